@@ -1,0 +1,64 @@
+"""egoloc: locate visual queries in 3D from egocentric video.
+
+Each subcommand lives in the module that owns its stage and exposes two functions:
+``add_arguments(parser: argparse.ArgumentParser) -> None`` and
+``run(args: argparse.Namespace) -> int`` (the exit code). Only the module of the subcommand
+being run is imported, so ``egoloc evaluate`` does not import torch.
+
+Errors meant for the user (:class:`egoloc.errors.EgolocError`) are printed as one line and
+give exit code 2; an unexpected exception is a bug and keeps its traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+from collections.abc import Sequence
+
+from egoloc.errors import EgolocError
+
+# name -> (module, one-line help)
+SUBCOMMANDS: dict[str, tuple[str, str]] = {
+    "evaluate": ("egoloc.evaluation", "score VQ3D predictions with the official metric"),
+}
+
+
+def setup_logging(verbose: bool = False) -> None:
+    """Send the ``egoloc`` logger to stderr (INFO, or DEBUG when verbose)."""
+    logger = logging.getLogger("egoloc")
+    if not logger.handlers:
+        handler = logging.StreamHandler()
+        handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+        logger.addHandler(handler)
+    logger.setLevel(logging.DEBUG if verbose else logging.INFO)
+
+
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The parser; only ``command``'s module is imported to add its arguments."""
+    parser = argparse.ArgumentParser(prog="egoloc", description=__doc__.splitlines()[0])
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name, (module, help_text) in SUBCOMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        p.set_defaults(_module=module)
+        if name == command:
+            importlib.import_module(module).add_arguments(p)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    command = next((a for a in argv if not a.startswith("-")), None)
+    args = build_parser(command if command in SUBCOMMANDS else None).parse_args(argv)
+    setup_logging(args.verbose)
+    try:
+        return int(importlib.import_module(args._module).run(args) or 0)
+    except EgolocError as e:
+        print(f"egoloc {args.command}: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

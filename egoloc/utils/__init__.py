@@ -1,0 +1,1 @@
+"""Small helpers shared by every stage: atomic output and settings hashes."""
