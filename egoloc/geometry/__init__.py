@@ -1,0 +1,45 @@
+"""Geometry: camera models, poses and Sim3, back-projection and multi-view aggregation.
+
+Conventions live in the module docstrings that own them: :mod:`egoloc.geometry.camera`
+(camera axes, pixel centres, z-depths) and :mod:`egoloc.geometry.pose` (``T_world_cam``,
+COLMAP's ``cam_from_world`` at the boundary, scan vs annotation frame).
+"""
+
+from egoloc.geometry.camera import MODELS, Camera
+from egoloc.geometry.pose import (
+    R_SCAN_FROM_ANNOTATION,
+    Sim3,
+    annotation_to_scan,
+    camera_center,
+    estimate_sim3,
+    estimate_sim3_ransac,
+    invert_pose,
+    look_at,
+    make_pose,
+    pose_from_colmap,
+    pose_to_colmap,
+    rotation_about_axis,
+    rotation_angle_deg,
+    scan_to_annotation,
+    transform_points,
+)
+
+__all__ = [
+    "MODELS",
+    "R_SCAN_FROM_ANNOTATION",
+    "Camera",
+    "Sim3",
+    "annotation_to_scan",
+    "camera_center",
+    "estimate_sim3",
+    "estimate_sim3_ransac",
+    "invert_pose",
+    "look_at",
+    "make_pose",
+    "pose_from_colmap",
+    "pose_to_colmap",
+    "rotation_about_axis",
+    "rotation_angle_deg",
+    "scan_to_annotation",
+    "transform_points",
+]
