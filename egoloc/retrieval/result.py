@@ -1,0 +1,291 @@
+"""The VQ2D result: per query, its whole score signal and the response frames selected from it.
+
+A :class:`VQ2DResult` is saved as one JSON file (``egoloc-vq2d-result``, version 1)::
+
+    {
+      "format": "egoloc-vq2d-result", "version": 1,
+      "settings": {...},                  # what made it (model, scoring and peak settings)
+      "queries": [
+        {
+          "clip_uid": "...", "annotation_index": 0, "qset_id": "1",
+          "query_frame": 120,             # clip frame of the query; the search window is before it
+          "strategy": "last_peak",        # how `selected` was chosen (null: not yet selected)
+          "note": null,                   # why a query has no (or a shortened) signal, else null
+          "frames": [0, 1, ...],          # F searched clip frames, ascending, each < query_frame
+          "scores": [0.013, ...],         # F top-1 scores in [0, 1], one per searched frame
+          "boxes": [[x1, y1, x2, y2], null, ...],  # F top-1 boxes; null: the frame had no proposal
+          "selected": [                   # the response frames, ascending frame
+            {"frame": 87, "box": [x1, y1, x2, y2], "score": 0.93}
+          ]
+        }
+      ]
+    }
+
+Boxes are ``x1, y1, x2, y2`` float pixels of the original frame, frames are 0-based clip frame
+numbers (5 fps), as everywhere in the project. Scores are written with 6 decimals and boxes
+with 2. A query with an empty ``frames`` list (query frame 0, a blank visual crop, ...) says
+why in ``note`` and has no ``selected`` frames.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from egoloc.errors import InputError
+from egoloc.retrieval.peaks import PeakConfig, select_frames
+from egoloc.utils.io import read_json, write_json
+
+log = logging.getLogger("egoloc.retrieval")
+
+FORMAT = "egoloc-vq2d-result"
+VERSION = 1
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+class SelectedFrame(NamedTuple):
+    """One response frame: clip frame number, top-1 box ``(x1, y1, x2, y2)``, its score."""
+
+    frame: int
+    box: tuple[float, float, float, float]
+    score: float
+
+
+@dataclass(frozen=True)
+class QueryResponse:
+    """One query's score signal over its search window, and the frames selected from it.
+
+    Attributes:
+        clip_uid: the clip.
+        annotation_index: index of the annotation in the clip's ``annotations`` list.
+        qset_id: the query set id within the annotation (``"1"``, ``"2"``, ...).
+        query_frame: the query frame; every searched frame is before it.
+        frames: ``(F,)`` int64 searched clip frames, strictly ascending.
+        scores: ``(F,)`` float32 top-1 score per searched frame, in ``[0, 1]``.
+        boxes: ``(F, 4)`` float32 top-1 box per searched frame; a NaN row: no proposal.
+        selected: the response frames, ascending.
+        strategy: the selection strategy that chose ``selected`` (``None``: not selected yet).
+        note: why the signal is empty or shorter than the search window, else ``None``.
+    """
+
+    clip_uid: str
+    annotation_index: int
+    qset_id: str
+    query_frame: int
+    frames: np.ndarray
+    scores: np.ndarray
+    boxes: np.ndarray
+    selected: list[SelectedFrame] = field(default_factory=list)
+    strategy: str | None = None
+    note: str | None = None
+
+    def __post_init__(self) -> None:
+        frames = np.asarray(self.frames, dtype=np.int64).reshape(-1)
+        scores = np.asarray(self.scores, dtype=np.float32).reshape(-1)
+        boxes = np.asarray(self.boxes, dtype=np.float32).reshape(-1, 4)
+        object.__setattr__(self, "frames", frames)
+        object.__setattr__(self, "scores", scores)
+        object.__setattr__(self, "boxes", boxes)
+        where = "query response"
+        if scores.shape[0] != frames.shape[0] or boxes.shape[0] != frames.shape[0]:
+            raise InputError(
+                where,
+                "scores/boxes",
+                f"one score and one box per frame ({frames.shape[0]})",
+                f"{scores.shape[0]} scores, {boxes.shape[0]} boxes",
+            )
+        if frames.size and (np.any(np.diff(frames) <= 0) or frames[0] < 0):
+            raise InputError(where, "frames", "strictly ascending frame numbers >= 0")
+        if frames.size and frames[-1] >= self.query_frame:
+            raise InputError(
+                where, "frames", f"frames before the query frame {self.query_frame}", frames[-1]
+            )
+        if not np.all(np.isfinite(scores)) or np.any((scores < 0) | (scores > 1)):
+            raise InputError(where, "scores", "finite scores in [0, 1]")
+        if np.any(np.isnan(boxes).any(1) != np.isnan(boxes).all(1)):
+            raise InputError(where, "boxes", "rows of four numbers or all NaN (no proposal)")
+
+    @property
+    def query_id(self) -> str:
+        """``clip_uid/annotation_index/qset_id``, for logs and file names."""
+        return f"{self.clip_uid}/{self.annotation_index}/{self.qset_id}"
+
+    def track_indices(self, track_frames: np.ndarray) -> np.ndarray:
+        """Sample indices of the given clip frames among :attr:`frames` (absent ones dropped).
+
+        Args:
+            track_frames: ``(T,)`` clip frame numbers, e.g. the true response track.
+
+        Returns:
+            ``(T',)`` int64 indices into :attr:`frames`.
+        """
+        track = np.asarray(track_frames, dtype=np.int64).reshape(-1)
+        idx = np.searchsorted(self.frames, track)
+        ok = idx < self.frames.size
+        ok[ok] = self.frames[idx[ok]] == track[ok]
+        return idx[ok]
+
+    def select(
+        self,
+        config: PeakConfig | None = None,
+        strategy: str | None = None,
+        true_frames: np.ndarray | None = None,
+    ) -> QueryResponse:
+        """A copy with :attr:`selected` chosen by a strategy from :mod:`egoloc.retrieval.peaks`.
+
+        Frames without a proposal are never selected.
+
+        Args:
+            config: peak settings (the paper's by default).
+            strategy: the strategy (``None``: ``config.strategy``).
+            true_frames: ``(T,)`` clip frames of the true response track (for ``gt_track``).
+        """
+        config = config or PeakConfig()
+        strategy = strategy or config.strategy
+        track = None if true_frames is None else self.track_indices(true_frames)
+        picked = select_frames(self.scores, strategy, config, true_track=track)
+        has_box = ~np.isnan(self.boxes[picked]).any(1)
+        if not has_box.all():
+            log.debug(
+                "%s: %d selected frames without a proposal dropped",
+                self.query_id,
+                int((~has_box).sum()),
+            )
+        selected = [
+            SelectedFrame(
+                int(self.frames[i]),
+                tuple(float(v) for v in self.boxes[i]),
+                float(self.scores[i]),
+            )
+            for i in picked[has_box]
+        ]
+        return dataclasses.replace(self, selected=selected, strategy=strategy)
+
+    def to_json(self) -> dict[str, Any]:
+        """The query as its JSON object (see the module docstring)."""
+        boxes = [None if np.isnan(b).any() else [round(float(v), 2) for v in b] for b in self.boxes]
+        return {
+            "clip_uid": self.clip_uid,
+            "annotation_index": int(self.annotation_index),
+            "qset_id": str(self.qset_id),
+            "query_frame": int(self.query_frame),
+            "strategy": self.strategy,
+            "note": self.note,
+            "frames": self.frames.tolist(),
+            "scores": [round(float(s), 6) for s in self.scores],
+            "boxes": boxes,
+            "selected": [
+                {"frame": s.frame, "box": [round(v, 2) for v in s.box], "score": round(s.score, 6)}
+                for s in self.selected
+            ],
+        }
+
+    @classmethod
+    def from_json(cls, data: Any, source: str | os.PathLike[str], where: str) -> QueryResponse:
+        """Read one query object; :class:`InputError` names ``source`` and ``where`` if bad."""
+
+        def need(
+            obj: Any, key: str, types: type | tuple[type, ...], expected: str, at: str = where
+        ) -> Any:
+            if not isinstance(obj, dict) or key not in obj or not isinstance(obj[key], types):
+                got = obj.get(key) if isinstance(obj, dict) else obj
+                raise InputError(source, f"{at}.{key}", expected, got)
+            return obj[key]
+
+        def number_list(key: str) -> list:
+            values = need(data, key, list, "a list of numbers")
+            if not all(_is_number(v) for v in values):
+                raise InputError(source, f"{where}.{key}", "a list of numbers")
+            return values
+
+        frames = number_list("frames")
+        scores = number_list("scores")
+        raw_boxes = need(data, "boxes", list, "a list of boxes")
+        boxes = np.full((len(raw_boxes), 4), np.nan, dtype=np.float32)
+        for i, b in enumerate(raw_boxes):
+            if b is None:
+                continue
+            if not (isinstance(b, list) and len(b) == 4 and all(_is_number(v) for v in b)):
+                raise InputError(source, f"{where}.boxes[{i}]", "[x1, y1, x2, y2] or null", b)
+            boxes[i] = b
+        selected = []
+        for i, s in enumerate(need(data, "selected", list, "a list of selected frames")):
+            at = f"{where}.selected[{i}]"
+            box = need(s, "box", list, "[x1, y1, x2, y2]", at)
+            if len(box) != 4 or not all(_is_number(v) for v in box):
+                raise InputError(source, f"{at}.box", "[x1, y1, x2, y2]", box)
+            selected.append(
+                SelectedFrame(
+                    need(s, "frame", int, "a frame number", at),
+                    tuple(float(v) for v in box),
+                    float(need(s, "score", (int, float), "a score", at)),
+                )
+            )
+        strategy = data.get("strategy")
+        note = data.get("note")
+        try:
+            return cls(
+                clip_uid=need(data, "clip_uid", str, "a clip uid (string)"),
+                annotation_index=need(data, "annotation_index", int, "an annotation index"),
+                qset_id=need(data, "qset_id", str, "a query set id (string)"),
+                query_frame=need(data, "query_frame", int, "a query frame number"),
+                frames=np.asarray(frames, dtype=np.int64),
+                scores=np.asarray(scores, dtype=np.float32),
+                boxes=boxes,
+                selected=selected,
+                strategy=None if strategy is None else str(strategy),
+                note=None if note is None else str(note),
+            )
+        except InputError as e:
+            raise InputError(source, f"{where}.{e.field}", e.expected, e.got) from None
+
+
+@dataclass(frozen=True)
+class VQ2DResult:
+    """The VQ2D result of a run: its settings and every query's response."""
+
+    queries: list[QueryResponse]
+    settings: dict[str, Any] = field(default_factory=dict)
+
+    def save(self, path: str | os.PathLike[str]) -> Path:
+        """Write the result JSON atomically; returns ``path``."""
+        path = Path(path)
+        write_json(
+            path,
+            {
+                "format": FORMAT,
+                "version": VERSION,
+                "settings": self.settings,
+                "queries": [q.to_json() for q in self.queries],
+            },
+        )
+        return path
+
+    @classmethod
+    def load(cls, path: str | os.PathLike[str]) -> VQ2DResult:
+        """Read a result JSON; :class:`InputError` names the file and field when it is bad."""
+        data = read_json(path)
+        if not isinstance(data, dict) or data.get("format") != FORMAT:
+            got = data.get("format") if isinstance(data, dict) else type(data).__name__
+            raise InputError(path, "format", f'"{FORMAT}"', got)
+        if data.get("version") != VERSION:
+            raise InputError(path, "version", str(VERSION), data.get("version"))
+        queries = data.get("queries")
+        if not isinstance(queries, list):
+            raise InputError(path, "queries", "a list of query objects", queries)
+        settings = data.get("settings") or {}
+        if not isinstance(settings, dict):
+            raise InputError(path, "settings", "an object", settings)
+        return cls(
+            [QueryResponse.from_json(q, path, f"queries[{i}]") for i, q in enumerate(queries)],
+            settings,
+        )

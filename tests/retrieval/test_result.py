@@ -1,0 +1,105 @@
+"""The VQ2D result: selection in frame numbers, JSON round trip, bad files."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from egoloc.errors import InputError
+from egoloc.retrieval.peaks import PeakConfig
+from egoloc.retrieval.result import QueryResponse, SelectedFrame, VQ2DResult
+
+
+def test_select_reports_clip_frames_boxes_and_scores(two_sightings: QueryResponse) -> None:
+    r = two_sightings
+    last = r.select(PeakConfig(strategy="last_peak"))
+    assert last.strategy == "last_peak"
+    assert [s.frame for s in last.selected] == [105]
+    assert last.selected[0] == SelectedFrame(105, (105.0, 106.0, 125.5, 135.25), pytest.approx(0.6))
+    top = r.select(strategy="top_peak")
+    assert [s.frame for s in top.selected] == [45]
+    window = r.select(strategy="peak_window")
+    assert [s.frame for s in window.selected] == list(range(40, 51)) + list(range(100, 111))
+    assert r.selected == []  # the original is unchanged
+
+
+def test_gt_track_maps_frame_numbers(two_sightings: QueryResponse) -> None:
+    r = two_sightings
+    oracle = r.select(strategy="gt_track", true_frames=np.array([131, 3, 60, 61, 125]))
+    # 131 is after the query frame, 3 before the first searched frame
+    assert [s.frame for s in oracle.selected] == [60, 61, 125]
+    np.testing.assert_array_equal(r.track_indices(np.array([10, 129, 130])), [0, 119])
+
+
+def test_frames_without_proposals_are_never_selected(two_sightings: QueryResponse) -> None:
+    r = two_sightings
+    boxes = r.boxes.copy()
+    boxes[(r.frames >= 100) & (r.frames <= 102)] = np.nan
+    r = QueryResponse(r.clip_uid, 2, "3", 130, r.frames, r.scores, boxes)
+    window = r.select(strategy="peak_window")
+    assert [s.frame for s in window.selected] == list(range(40, 51)) + list(range(103, 111))
+
+
+def test_json_round_trip(two_sightings: QueryResponse, tmp_path: Path) -> None:
+    r = two_sightings.select(strategy="peak_window")
+    boxes = r.boxes.copy()
+    boxes[5] = np.nan
+    r = QueryResponse(
+        r.clip_uid, 2, "3", 130, r.frames, r.scores, boxes, r.selected, r.strategy, None
+    )
+    empty = QueryResponse("clip-b", 0, "1", 0, [], [], np.zeros((0, 4)), note="query frame 0")
+    result = VQ2DResult([r, empty], {"peaks": {"strategy": "peak_window"}})
+    path = result.save(tmp_path / "out" / "vq2d.json")
+    raw = json.loads(path.read_text())
+    assert raw["format"] == "egoloc-vq2d-result" and raw["version"] == 1
+    assert raw["queries"][0]["boxes"][5] is None
+    back = VQ2DResult.load(path)
+    assert back.settings == {"peaks": {"strategy": "peak_window"}}
+    a, b = back.queries
+    np.testing.assert_array_equal(a.frames, r.frames)
+    np.testing.assert_allclose(a.scores, r.scores, atol=1e-6)
+    np.testing.assert_allclose(a.boxes, r.boxes, atol=0.01)
+    assert np.isnan(a.boxes[5]).all()
+    assert [s.frame for s in a.selected] == [s.frame for s in r.selected]
+    np.testing.assert_allclose([s.box for s in a.selected], [s.box for s in r.selected], atol=0.01)
+    np.testing.assert_allclose([s.score for s in a.selected], [s.score for s in r.selected], 1e-6)
+    assert (a.strategy, a.note, a.query_id) == ("peak_window", None, "clip-a/2/3")
+    assert b.frames.size == 0 and b.boxes.shape == (0, 4) and b.note == "query frame 0"
+
+
+def test_bad_responses_are_refused(two_sightings: QueryResponse) -> None:
+    r = two_sightings
+    with pytest.raises(InputError, match="before the query frame 100"):
+        QueryResponse("c", 0, "1", 100, r.frames, r.scores, r.boxes)
+    with pytest.raises(InputError, match="one score and one box per frame"):
+        QueryResponse("c", 0, "1", 200, r.frames, r.scores[:-1], r.boxes)
+    with pytest.raises(InputError, match="ascending"):
+        QueryResponse("c", 0, "1", 200, r.frames[::-1], r.scores, r.boxes)
+    with pytest.raises(InputError, match=r"in \[0, 1\]"):
+        QueryResponse("c", 0, "1", 200, r.frames, r.scores + 1, r.boxes)
+
+
+def test_bad_files_name_the_field(two_sightings: QueryResponse, tmp_path: Path) -> None:
+    good = VQ2DResult([two_sightings.select()]).save(tmp_path / "good.json")
+    data = json.loads(good.read_text())
+
+    def write(mutate) -> Path:
+        d = json.loads(json.dumps(data))
+        mutate(d)
+        p = tmp_path / "bad.json"
+        p.write_text(json.dumps(d))
+        return p
+
+    with pytest.raises(InputError, match="bad.json: format"):
+        VQ2DResult.load(write(lambda d: d.update(format="other")))
+    with pytest.raises(InputError, match=r"queries\[0\]\.scores: expected a list of numbers"):
+        VQ2DResult.load(write(lambda d: d["queries"][0].update(scores="high")))
+    with pytest.raises(InputError, match=r"queries\[0\]\.boxes\[3\]"):
+        VQ2DResult.load(write(lambda d: d["queries"][0]["boxes"].__setitem__(3, [1, 2])))
+    with pytest.raises(InputError, match=r"queries\[0\]\.selected\[0\]\.frame"):
+        VQ2DResult.load(write(lambda d: d["queries"][0]["selected"][0].pop("frame")))
+    with pytest.raises(InputError, match=r"queries\[0\]\.frames: expected frames before"):
+        VQ2DResult.load(write(lambda d: d["queries"][0].update(query_frame=5)))
