@@ -1,0 +1,1 @@
+"""Models: the frozen proposal detector, the Siamese head and their Lightning training."""
