@@ -40,7 +40,9 @@ def test_proposals_and_features_shapes(detector):
     images = [torch.rand(3, 96, 128), torch.rand(3, 150, 100)]
     out = detector(images)
     assert len(out.boxes) == len(out.objectness) == len(out.features) == 2
-    for image, boxes, obj, feats in zip(images, out.boxes, out.objectness, out.features):
+    for image, boxes, obj, feats in zip(
+        images, out.boxes, out.objectness, out.features, strict=True
+    ):
         k = boxes.shape[0]
         assert 0 < k <= 20
         assert boxes.shape == (k, 4) and boxes.dtype == torch.float32
