@@ -5,7 +5,9 @@ Conventions live in the module docstrings that own them: :mod:`egoloc.geometry.c
 COLMAP's ``cam_from_world`` at the boundary, scan vs annotation frame).
 """
 
+from egoloc.geometry.aggregate import AGGREGATIONS, aggregate
 from egoloc.geometry.camera import MODELS, Camera
+from egoloc.geometry.localize import backproject, box_center, to_camera_frame, triangulate
 from egoloc.geometry.pose import (
     R_SCAN_FROM_ANNOTATION,
     Sim3,
@@ -25,11 +27,15 @@ from egoloc.geometry.pose import (
 )
 
 __all__ = [
+    "AGGREGATIONS",
     "MODELS",
     "R_SCAN_FROM_ANNOTATION",
     "Camera",
     "Sim3",
+    "aggregate",
     "annotation_to_scan",
+    "backproject",
+    "box_center",
     "camera_center",
     "estimate_sim3",
     "estimate_sim3_ransac",
@@ -41,5 +47,7 @@ __all__ = [
     "rotation_about_axis",
     "rotation_angle_deg",
     "scan_to_annotation",
+    "to_camera_frame",
     "transform_points",
+    "triangulate",
 ]
