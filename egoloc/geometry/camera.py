@@ -48,7 +48,7 @@ MODELS: dict[str, tuple[str, ...]] = {
 """Supported models and the names of their parameters, in COLMAP's order."""
 
 _UNDISTORT_ITERS = 100
-_UNDISTORT_TOL = 1e-14  # converged: residual in normalised distorted coordinates
+_UNDISTORT_TOL = 1e-13  # converged: residual in normalised distorted coordinates
 _UNDISTORT_FAIL = 1e-8  # not converged (no preimage, e.g. beyond a distortion fold): NaN
 
 
@@ -264,7 +264,7 @@ class Camera:
 
         Radially symmetric models solve for the radius by 1D Newton (the fisheye model for the
         angle ``theta``, so rays up to 90 degrees off-axis are handled); ``OPENCV`` uses 2D
-        Newton. Converges to ~1e-14 inside the field of view; points without a preimage (beyond
+        Newton. Converges to ~1e-13 inside the field of view; points without a preimage (beyond
         a fold of the distortion polynomial) come back as NaN.
 
         Args:
@@ -308,8 +308,17 @@ class Camera:
             res = f - xy_d
             if np.all(~np.isfinite(res) | (np.abs(res) <= _UNDISTORT_TOL)):
                 break
+            # Newton step J^-1 res, with the 2x2 inverse written out (batched solve is slow).
+            det = J[..., 0, 0] * J[..., 1, 1] - J[..., 0, 1] * J[..., 1, 0]
+            step = np.stack(
+                [
+                    J[..., 1, 1] * res[..., 0] - J[..., 0, 1] * res[..., 1],
+                    J[..., 0, 0] * res[..., 1] - J[..., 1, 0] * res[..., 0],
+                ],
+                axis=-1,
+            )
             with np.errstate(divide="ignore", invalid="ignore"):
-                xy = xy - np.linalg.solve(J, res[..., None])[..., 0]
+                xy = xy - step / det[..., None]
         res = self._distort_opencv(xy)[0] - xy_d
         failed = ~(np.abs(res).max(axis=-1) <= _UNDISTORT_FAIL)
         return np.where(failed[..., None], np.nan, xy)
