@@ -1,0 +1,371 @@
+"""One pass over a clip scores every query of that clip.
+
+Each frame before the clip's largest query frame is read once and run once through the frozen
+detector; its proposals are embedded once by the Siamese head and scored against the embedded
+visual crop of every query (score = sigmoid of the head's logit, in ``[0, 1]``). Per query and
+frame the top-1 proposal's box and score are kept. A query searches only its own window
+``[0, query_frame)``: frames at or after its query frame are not searched for it.
+
+Inputs that cannot be searched give a query an empty signal with a ``note`` and a counted
+warning, never a guess: a query frame of 0, a visual crop that is blank (no area inside its
+frame, or uniform pixels) or whose frame is missing. A clip with fewer frames on disk than a
+query's window is searched where it has frames, and the response says so in its ``note``; an
+unreadable frame is skipped for every query (counted). A frame without any proposal has score 0
+and a NaN box.
+
+Cache: ``<cache_dir>/<clip_uid>/vq2d_scores.npz`` holds the per-frame scores and boxes of every
+query and how many of the clip's frames are done. It is written atomically every
+``ScoringConfig.save_every`` frames and at the end, and keyed by
+:func:`egoloc.utils.io.settings_hash` of the model identity, the crop settings, the query list
+(key, query frame, visual crop) and the frames searched; a killed run continues from the frames
+already scored, and a cache made by other settings is recomputed from scratch.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset
+from tqdm.auto import tqdm
+
+from egoloc.data.ego4d import VQ2DQuery
+from egoloc.data.frames import FrameSource
+from egoloc.data.vq2d import image_to_tensor, prepare_crop
+from egoloc.errors import InputError
+from egoloc.retrieval.result import QueryResponse
+from egoloc.utils.io import atomic_path, settings_hash
+
+if TYPE_CHECKING:  # importing it would pull in Lightning
+    from egoloc.models.module import RetrievalModel
+
+log = logging.getLogger("egoloc.retrieval")
+
+CACHE_NAME = "vq2d_scores.npz"
+CACHE_VERSION = 1
+
+
+@dataclass(frozen=True)
+class ScoringConfig:
+    """How a clip is scored (none of these change the scores, so none is in the cache key).
+
+    Args:
+        batch_size: frames per detector forward.
+        num_workers: frame-reading worker processes (0: read in the main process).
+        save_every: frames between two partial cache saves.
+        progress: show a progress bar.
+    """
+
+    batch_size: int = 8
+    num_workers: int = 0
+    save_every: int = 200
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        for name in ("batch_size", "save_every"):
+            if getattr(self, name) < 1:
+                raise InputError("scoring config", name, "an integer >= 1", getattr(self, name))
+        if self.num_workers < 0:
+            raise InputError("scoring config", "num_workers", "an integer >= 0", self.num_workers)
+
+
+def model_identity(model: RetrievalModel) -> str:
+    """A fingerprint of the model's weights and crop settings (part of the cache key)."""
+    digest = hashlib.sha256()
+    for name, tensor in sorted(model.state_dict().items()):
+        digest.update(name.encode())
+        digest.update(tensor.detach().cpu().contiguous().numpy().tobytes())
+    return settings_hash(digest.hexdigest(), model.crop_context, model.crop_size)
+
+
+class _ClipFrames(Dataset):
+    """Frames of one clip as ``(frame, (3, H, W) tensor or None, error or None)``."""
+
+    def __init__(self, source: FrameSource, clip_uid: str, frames: Sequence[int]) -> None:
+        self.source, self.clip_uid, self.frames = source, clip_uid, list(frames)
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def __getitem__(self, i: int) -> tuple[int, torch.Tensor | None, str | None]:
+        frame = self.frames[i]
+        try:
+            return frame, image_to_tensor(self.source.read(self.clip_uid, frame)), None
+        except InputError as e:
+            return frame, None, str(e)
+
+
+def _as_list(batch: list) -> list:
+    return batch
+
+
+@dataclass
+class _Query:
+    """A query being scored: its record, its prepared crop (``None``: it cannot be searched,
+    ``note`` says why) and ``scale (4,)``: frame-file pixels per original pixel (x, y, x, y)."""
+
+    query: VQ2DQuery
+    crop: torch.Tensor | None = None
+    note: str | None = None
+    scale: np.ndarray | None = None
+
+
+def _prepare_query(model: RetrievalModel, source: FrameSource, query: VQ2DQuery) -> _Query:
+    """Read and check a query's visual crop; a query that cannot be searched gets a note.
+
+    The crop box is in original pixels (``original_width x original_height``); the frame file
+    may be smaller or larger, and the box is scaled to the file's pixels."""
+    if query.query_frame <= 0:
+        return _Query(query, note="query frame 0: the search window [0, 0) is empty")
+    vc = query.visual_crop
+    try:
+        image = source.read(query.key.clip_uid, vc.frame_number)
+    except InputError as e:
+        return _Query(query, note=f"visual crop frame unavailable: {e}")
+    h, w = image.shape[:2]
+    sx, sy = w / vc.original_width, h / vc.original_height
+    scale = np.array([sx, sy, sx, sy])
+    x1, y1, x2, y2 = box = vc.xyxy * scale
+    if min(x2, w) - max(x1, 0) < 1 or min(y2, h) - max(y1, 0) < 1:
+        return _Query(
+            query,
+            note=f"blank visual crop: box {vc.xyxy.round(1).tolist()} has no area inside "
+            f"frame {vc.frame_number}",
+        )
+    inside = image[
+        int(max(y1, 0)) : int(np.ceil(min(y2, h))), int(max(x1, 0)) : int(np.ceil(min(x2, w)))
+    ]
+    if int(inside.max()) == int(inside.min()):
+        return _Query(query, note=f"blank visual crop: uniform pixels in frame {vc.frame_number}")
+    try:
+        crop = prepare_crop(image, box, context=model.crop_context, size=model.crop_size)
+    except InputError as e:
+        return _Query(query, note=f"visual crop refused: {e}")
+    return _Query(query, crop=crop, scale=scale)
+
+
+def _cache_key(model_id: str, queries: Sequence[VQ2DQuery], frames: np.ndarray) -> str:
+    described = [
+        (tuple(q.key), q.query_frame, q.visual_crop.frame_number, q.visual_crop.xyxy.tolist())
+        for q in queries
+    ]
+    return settings_hash(CACHE_VERSION, model_id, described, frames)
+
+
+def _load_cache(path: Path, key: str, shape: tuple[int, int]) -> dict[str, Any] | None:
+    """The cached arrays when ``path`` was made with ``key``; ``None`` otherwise (logged)."""
+    if not path.is_file():
+        return None
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            cached = {name: data[name] for name in ("key", "done", "scores", "boxes", "skipped")}
+    except (OSError, ValueError, KeyError) as e:
+        log.warning("%s: unreadable score cache (%s), recomputing", path, e)
+        return None
+    if str(cached["key"]) != key or cached["scores"].shape != shape:
+        log.info("%s: made with other settings, recomputing", path)
+        return None
+    return cached
+
+
+def _save_cache(path: Path, key: str, done: int, scores, boxes, skipped) -> None:
+    with atomic_path(path) as tmp:
+        np.savez(
+            tmp, key=np.array(key), done=np.array(done), scores=scores, boxes=boxes, skipped=skipped
+        )
+
+
+def score_clip(
+    model: RetrievalModel,
+    source: FrameSource,
+    clip_uid: str,
+    queries: Sequence[VQ2DQuery],
+    config: ScoringConfig | None = None,
+    *,
+    cache_dir: str | os.PathLike[str] | None = None,
+    model_id: str | None = None,
+    device: str | torch.device | None = None,
+) -> list[QueryResponse]:
+    """Score every query of one clip in one pass over its frames.
+
+    Args:
+        model: the trained detector + head + crop settings (eval mode).
+        source: where the clip's frames are.
+        clip_uid: the clip; every query must belong to it.
+        queries: the clip's queries (any order; the result keeps it).
+        config: batching, workers, cache saves, progress.
+        cache_dir: work folder for the per-clip cache (``None``: no cache).
+        model_id: the model's identity for the cache key (default: :func:`model_identity`;
+            pass it when scoring many clips with the same model).
+        device: where to run (default: where the model's weights are).
+
+    Returns:
+        One unselected :class:`QueryResponse` per query, in the order given: ``frames (F,)``,
+        ``scores (F,)``, ``boxes (F, 4)``.
+    """
+    config = config or ScoringConfig()
+    for q in queries:
+        if q.key.clip_uid != clip_uid:
+            raise InputError("queries", str(q.key), f"queries of clip {clip_uid}", q.key.clip_uid)
+    if device is not None:
+        model.to(device)
+    model.eval()
+    prepared = [_prepare_query(model, source, q) for q in queries]
+    for p in prepared:
+        if p.note:
+            log.warning("%s: %s", p.query.key, p.note)
+    active = np.array([i for i, p in enumerate(prepared) if p.crop is not None], dtype=np.int64)
+    qf = np.array([q.query_frame for q in queries], dtype=np.int64)
+    last = int(qf[active].max()) if active.size else 0
+    frames = np.array([f for f in source.frame_numbers(clip_uid) if f < last], dtype=np.int64)
+    shape = (len(queries), frames.size)
+    scores = np.full(shape, np.nan, dtype=np.float32)
+    boxes = np.full((*shape, 4), np.nan, dtype=np.float32)
+    skipped = np.zeros(frames.size, dtype=bool)
+    done = 0
+    cache = key = None
+    if cache_dir is not None and frames.size:
+        cache = Path(cache_dir) / clip_uid / CACHE_NAME
+        key = _cache_key(model_id or model_identity(model), queries, frames)
+        cached = _load_cache(cache, key, shape)
+        if cached is not None:
+            done = int(cached["done"])
+            scores[:], boxes[:], skipped[:] = cached["scores"], cached["boxes"], cached["skipped"]
+            log.info("clip %s: %d of %d frames already scored", clip_uid, done, frames.size)
+    if done < frames.size:
+        weights = next(model.parameters())
+        with torch.inference_mode():
+            crops = torch.stack([prepared[i].crop for i in active]).to(weights)
+            q_emb = model.head.embed(model.detector.crop_features(crops))
+        loader = DataLoader(
+            _ClipFrames(source, clip_uid, frames[done:].tolist()),
+            batch_size=config.batch_size,
+            num_workers=config.num_workers,
+            collate_fn=_as_list,
+            pin_memory=weights.device.type == "cuda",
+        )
+        bar = tqdm(
+            total=frames.size,
+            initial=done,
+            desc=f"score {clip_uid}",
+            unit="frame",
+            disable=not config.progress,
+            leave=False,
+        )
+        last_save = done
+        for batch in loader:
+            good, columns = [], []
+            for j, (frame, image, error) in enumerate(batch):
+                if error is None:
+                    good.append((frame, image))
+                    columns.append(done + j)
+                else:
+                    skipped[done + j] = True
+                    log.warning("clip %s: frame %d skipped: %s", clip_uid, frame, error)
+            if good:
+                _score_batch(model, q_emb, active, qf[active], good, columns, scores, boxes)
+            done += len(batch)
+            bar.update(len(batch))
+            if cache is not None and done - last_save >= config.save_every and done < frames.size:
+                _save_cache(cache, key, done, scores, boxes, skipped)
+                last_save = done
+        bar.close()
+        if cache is not None:
+            _save_cache(cache, key, done, scores, boxes, skipped)
+    if skipped.any():
+        log.warning("clip %s: %d unreadable frames skipped", clip_uid, int(skipped.sum()))
+    return [
+        _response(p, frames, scores[i], boxes[i], skipped) if p.crop is not None else _empty(p)
+        for i, p in enumerate(prepared)
+    ]
+
+
+@torch.inference_mode()
+def _score_batch(
+    model: RetrievalModel,
+    q_emb: torch.Tensor,
+    active: np.ndarray,
+    active_qf: np.ndarray,
+    batch: list[tuple[int, torch.Tensor]],
+    columns: list[int],
+    scores: np.ndarray,
+    boxes: np.ndarray,
+) -> None:
+    """Detect once per frame, embed every proposal once, score all active queries at once.
+
+    Args:
+        q_emb: ``(A, D)`` embedded visual crops of the active queries.
+        active: ``(A,)`` their rows in ``scores``; ``active_qf: (A,)`` their query frames.
+        batch: ``(frame, (3, H, W) image)`` pairs; ``columns``: their columns in ``scores``.
+        scores: ``(Q, N)`` top-1 scores, filled in place for the queries searching each frame.
+        boxes: ``(Q, N, 4)`` top-1 boxes, filled likewise.
+    """
+    device = q_emb.device
+    out = model.detector([im.to(device, non_blocking=True) for _, im in batch])
+    counts = [len(b) for b in out.boxes]
+    if sum(counts):
+        prop_emb = model.head.embed(torch.cat(out.features))
+        per_frame = torch.sigmoid(model.head.logits(q_emb, prop_emb)).float().split(counts, 1)
+    else:
+        per_frame = [None] * len(batch)
+    for (frame, _), col, frame_boxes, probs in zip(
+        batch, columns, out.boxes, per_frame, strict=True
+    ):
+        searching = active_qf > frame
+        rows = active[searching]
+        if probs is None or probs.shape[1] == 0:  # no proposal in this frame
+            scores[rows, col] = 0.0
+            continue
+        best, idx = probs[torch.as_tensor(searching, device=device)].max(1)
+        scores[rows, col] = best.cpu().numpy()
+        boxes[rows, col] = frame_boxes[idx].float().cpu().numpy()
+
+
+def _empty(p: _Query) -> QueryResponse:
+    k = p.query.key
+    return QueryResponse(
+        k.clip_uid,
+        k.annotation_index,
+        k.qset_id,
+        p.query.query_frame,
+        np.zeros(0, np.int64),
+        np.zeros(0, np.float32),
+        np.zeros((0, 4), np.float32),
+        note=p.note,
+    )
+
+
+def _response(
+    p: _Query, frames: np.ndarray, scores: np.ndarray, boxes: np.ndarray, skipped: np.ndarray
+) -> QueryResponse:
+    """The response of a searched query from its row of the clip's ``(N,)`` scores and
+    ``(N, 4)`` boxes (frame-file pixels, returned in original pixels); notes any gap."""
+    k, qf = p.query.key, p.query.query_frame
+    window = frames < qf
+    keep = window & ~skipped
+    notes = []
+    if window.sum() < qf:
+        notes.append(
+            f"the clip has only {int(window.sum())} of the {qf} frames before the query frame"
+        )
+    if (window & skipped).any():
+        notes.append(f"{int((window & skipped).sum())} unreadable frames skipped")
+    if notes:
+        log.warning("%s: %s", k, "; ".join(notes))
+    return QueryResponse(
+        k.clip_uid,
+        k.annotation_index,
+        k.qset_id,
+        qf,
+        frames[keep],
+        scores[keep],
+        boxes[keep] / p.scale,
+        note="; ".join(notes) or None,
+    )

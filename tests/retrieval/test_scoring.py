@@ -1,0 +1,275 @@
+"""One-pass scoring of a clip: detector sharing, search windows, cache resume, bad input.
+
+The model here is a test double that counts what the detector sees: four fixed proposals (the
+image quadrants) whose feature is their mean colour, and a head whose score is high when a
+proposal's colour (minus the grey background) points the same way as the crop's. Frames are
+written at half the annotation resolution, so every box also goes through the rescaling.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from egoloc.data.ego4d import FrameBox, QueryKey, VQ2DQuery
+from egoloc.data.frames import FrameSource
+from egoloc.errors import InputError
+from egoloc.models.detector import DetectorOutput
+from egoloc.retrieval.peaks import PeakConfig
+from egoloc.retrieval.scoring import CACHE_NAME, ScoringConfig, score_clip
+
+W, H = 64, 48  # frame files; the annotations' original frames are twice as large
+GREY = 100
+RED, GREEN = (255, 0, 0), (0, 255, 0)
+N_FRAMES = 40
+QUADRANTS = torch.tensor(
+    [[0, 0, 32, 24], [32, 0, 64, 24], [0, 24, 32, 48], [32, 24, 64, 48]], dtype=torch.float32
+)
+
+
+class CountingDetector(nn.Module):
+    """Proposes the four quadrants; records the frame number written in pixel (0, 0)."""
+
+    def __init__(self, fail_after: int | None = None) -> None:
+        super().__init__()
+        self.seen: list[int] = []
+        self.crop_calls: list[int] = []
+        self.fail_after = fail_after
+
+    def forward(self, images: list[torch.Tensor]) -> DetectorOutput:
+        if self.fail_after is not None and len(self.seen) >= self.fail_after:
+            raise RuntimeError("killed")
+        self.seen += [round(float(im[0, 0, 0]) * 255) for im in images]
+        feats = [
+            torch.stack([im[:, y1:y2, x1:x2].mean((1, 2)) for x1, y1, x2, y2 in QUADRANTS.int()])
+            for im in images
+        ]
+        return DetectorOutput(
+            boxes=[QUADRANTS.clone() for _ in images],
+            objectness=[torch.ones(4) for _ in images],
+            features=[f[:, :, None, None] for f in feats],
+        )
+
+    def crop_features(self, crops: torch.Tensor) -> torch.Tensor:
+        self.crop_calls.append(len(crops))
+        return crops.mean((2, 3))[:, :, None, None]
+
+
+class ColourHead(nn.Module):
+    def __init__(self) -> None:
+        super().__init__()
+        self.gain = nn.Parameter(torch.tensor(10.0))
+
+    def embed(self, roi_feats: torch.Tensor) -> torch.Tensor:
+        v = roi_feats.flatten(1) - GREY / 255
+        return v / (v.norm(dim=1, keepdim=True) + 1e-3)
+
+    def logits(self, query_emb: torch.Tensor, prop_emb: torch.Tensor) -> torch.Tensor:
+        return self.gain * query_emb @ prop_emb.T - 5
+
+
+class FakeModel(nn.Module):
+    crop_context = 2
+    crop_size = 16
+
+    def __init__(self, fail_after: int | None = None) -> None:
+        super().__init__()
+        self.detector = CountingDetector(fail_after)
+        self.head = ColourHead()
+
+
+def frame_image(f: int) -> np.ndarray:
+    """Red square top-left in frames 10..17 and bottom-right in 30..35; green bottom-left in
+    20..27; the frame number in pixel (0, 0)."""
+    im = np.full((H, W, 3), GREY, dtype=np.uint8)
+    if 10 <= f <= 17:
+        im[6:18, 8:20] = RED
+    if 30 <= f <= 35:
+        im[30:42, 40:52] = RED
+    if 20 <= f <= 27:
+        im[30:42, 8:20] = GREEN
+    im[0, 0] = f
+    return im
+
+
+@pytest.fixture
+def source(tmp_path: Path) -> FrameSource:
+    src = FrameSource(tmp_path / "frames", "{clip_uid}/{frame_number:06d}.png")
+    for f in range(N_FRAMES):
+        path = src.path("clip-1", f)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(path), cv2.cvtColor(frame_image(f), cv2.COLOR_RGB2BGR))
+    return src
+
+
+def query(qset: str, query_frame: int, crop_frame: int, file_box: tuple, clip="clip-1"):
+    """A query whose crop box is given in frame-file pixels (annotations are at 2x)."""
+    x1, y1, x2, y2 = (2 * v for v in file_box)
+    box = FrameBox(crop_frame, x1, y1, x2, y2, original_width=2 * W, original_height=2 * H)
+    return VQ2DQuery(QueryKey(clip, 0, qset), "video-1", query_frame, box)
+
+
+RED_Q = query("1", 28, 32, (40, 30, 52, 42))  # the red object, seen at 10..17 before frame 28
+GREEN_Q = query("2", 40, 22, (8, 30, 20, 42))  # the green object, seen at 20..27
+QUIET = ScoringConfig(batch_size=4, progress=False)
+
+
+def test_one_pass_serves_every_query(source: FrameSource) -> None:
+    model = FakeModel()
+    red, green = score_clip(model, source, "clip-1", [RED_Q, GREEN_Q], QUIET)
+    # every frame before the largest query frame went through the detector exactly once
+    assert sorted(model.detector.seen) == list(range(N_FRAMES))
+    assert model.detector.crop_calls == [2]  # both crops embedded together, once
+    np.testing.assert_array_equal(red.frames, np.arange(28))
+    np.testing.assert_array_equal(green.frames, np.arange(40))
+    assert red.note is None and green.note is None
+    seen = (red.frames >= 10) & (red.frames <= 17)
+    assert red.scores[seen].min() > 0.9 and red.scores[~seen].max() < 0.1
+    # top-1 box in original pixels (twice the file's): the top-left quadrant
+    np.testing.assert_allclose(red.boxes[seen], np.tile([0, 0, 64, 48], (8, 1)))
+    seen = (green.frames >= 20) & (green.frames <= 27)
+    assert green.scores[seen].min() > 0.9 and green.scores[~seen].max() < 0.1
+    np.testing.assert_allclose(green.boxes[seen], np.tile([0, 48, 64, 96], (8, 1)))
+
+
+def test_each_query_alone_gives_the_same_signal(source: FrameSource) -> None:
+    together = score_clip(FakeModel(), source, "clip-1", [RED_Q, GREEN_Q], QUIET)
+    alone_model = FakeModel()
+    (red,) = score_clip(alone_model, source, "clip-1", [RED_Q], QUIET)
+    assert sorted(alone_model.detector.seen) == list(range(28))  # its own window only
+    np.testing.assert_array_equal(red.frames, together[0].frames)
+    np.testing.assert_allclose(red.scores, together[0].scores, rtol=1e-6)
+    np.testing.assert_allclose(red.boxes, together[0].boxes)
+
+
+def test_search_window_excludes_later_sightings(source: FrameSource) -> None:
+    # the red object is also visible at 30..35, after its query frame 28: never selected
+    (red,) = score_clip(FakeModel(), source, "clip-1", [RED_Q], QUIET)
+    picked = red.select(strategy="all_peaks").selected
+    assert [s.frame for s in picked] == [13]
+    late = query("3", 40, 32, (40, 30, 52, 42))  # the same object asked at frame 40
+    (both,) = score_clip(FakeModel(), source, "clip-1", [late], QUIET)
+    near = PeakConfig(distance=10)  # the two sightings are 19 frames apart
+    assert [s.frame for s in both.select(near, "all_peaks").selected] == [13, 32]
+
+
+def test_killed_run_resumes_from_the_cache(source: FrameSource, tmp_path: Path) -> None:
+    work = tmp_path / "work"
+    cfg = ScoringConfig(batch_size=4, save_every=8, progress=False)
+    with pytest.raises(RuntimeError, match="killed"):
+        score_clip(
+            FakeModel(fail_after=20),
+            source,
+            "clip-1",
+            [RED_Q, GREEN_Q],
+            cfg,
+            cache_dir=work,
+            model_id="m",
+        )
+    assert (work / "clip-1" / CACHE_NAME).is_file()
+    resumed = FakeModel()
+    out = score_clip(resumed, source, "clip-1", [RED_Q, GREEN_Q], cfg, cache_dir=work, model_id="m")
+    assert sorted(resumed.detector.seen) == list(range(16, N_FRAMES))  # saved at 16
+    clean = score_clip(FakeModel(), source, "clip-1", [RED_Q, GREEN_Q], cfg)
+    for a, b in zip(out, clean, strict=True):
+        np.testing.assert_array_equal(a.frames, b.frames)
+        np.testing.assert_allclose(a.scores, b.scores, rtol=1e-6)
+        np.testing.assert_allclose(a.boxes, b.boxes)
+    again = FakeModel()
+    score_clip(again, source, "clip-1", [RED_Q, GREEN_Q], cfg, cache_dir=work, model_id="m")
+    assert again.detector.seen == []  # complete: nothing recomputed
+
+
+def test_cache_of_other_settings_is_recomputed(
+    source: FrameSource, tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    work = tmp_path / "work"
+    score_clip(FakeModel(), source, "clip-1", [RED_Q], QUIET, cache_dir=work, model_id="m1")
+    other_model = FakeModel()
+    with caplog.at_level(logging.INFO, logger="egoloc"):
+        score_clip(other_model, source, "clip-1", [RED_Q], QUIET, cache_dir=work, model_id="m2")
+    assert sorted(other_model.detector.seen) == list(range(28))
+    assert "made with other settings" in caplog.text
+    other_queries = FakeModel()
+    score_clip(
+        other_queries, source, "clip-1", [RED_Q, GREEN_Q], QUIET, cache_dir=work, model_id="m2"
+    )
+    assert sorted(other_queries.detector.seen) == list(range(40))
+    (work / "clip-1" / CACHE_NAME).write_bytes(b"not a zip file")
+    broken = FakeModel()
+    with caplog.at_level(logging.WARNING, logger="egoloc"):
+        score_clip(broken, source, "clip-1", [RED_Q, GREEN_Q], QUIET, cache_dir=work, model_id="m2")
+    assert sorted(broken.detector.seen) == list(range(40))
+    assert "unreadable score cache" in caplog.text
+
+
+def test_default_identity_follows_the_weights(source: FrameSource, tmp_path: Path) -> None:
+    work = tmp_path / "work"
+    score_clip(FakeModel(), source, "clip-1", [RED_Q], QUIET, cache_dir=work)
+    same = FakeModel()
+    score_clip(same, source, "clip-1", [RED_Q], QUIET, cache_dir=work)
+    assert same.detector.seen == []
+    changed = FakeModel()
+    with torch.no_grad():
+        changed.head.gain.fill_(9.0)
+    score_clip(changed, source, "clip-1", [RED_Q], QUIET, cache_dir=work)
+    assert len(changed.detector.seen) == 28
+
+
+def test_queries_that_cannot_be_searched(source: FrameSource) -> None:
+    model = FakeModel()
+    at_zero = query("4", 0, 22, (8, 30, 20, 42))
+    blank = query("5", 30, 22, (40, 4, 60, 20))  # only grey background there
+    outside = query("6", 30, 22, (70, 50, 90, 60))  # beyond the 64x48 file
+    missing = query("7", 30, 99, (8, 30, 20, 42))  # crop frame not on disk
+    out = score_clip(model, source, "clip-1", [at_zero, blank, outside, missing, GREEN_Q], QUIET)
+    notes = [r.note for r in out[:4]]
+    assert "query frame 0" in notes[0]
+    assert "blank visual crop: uniform pixels" in notes[1]
+    assert "blank visual crop" in notes[2] and "no area" in notes[2]
+    assert "visual crop frame unavailable" in notes[3]
+    for r in out[:4]:
+        assert r.frames.size == 0 and r.select().selected == []
+    assert model.detector.crop_calls == [1]
+    assert out[4].frames.size == 40 and out[4].note is None
+
+
+def test_nothing_to_search_runs_nothing(source: FrameSource) -> None:
+    model = FakeModel()
+    (r,) = score_clip(model, source, "clip-1", [query("4", 0, 22, (8, 30, 20, 42))], QUIET)
+    assert model.detector.seen == [] and model.detector.crop_calls == []
+    assert r.frames.size == 0
+
+
+def test_short_clip_and_unreadable_frames(source: FrameSource) -> None:
+    source.path("clip-1", 5).write_bytes(b"garbage")
+    long = query("8", 60, 22, (8, 30, 20, 42))
+    (r,) = score_clip(FakeModel(), source, "clip-1", [long], QUIET)
+    np.testing.assert_array_equal(r.frames, np.r_[0:5, 6:40])
+    assert "only 40 of the 60 frames" in r.note and "1 unreadable frames skipped" in r.note
+
+
+def test_queries_of_another_clip_are_refused(source: FrameSource) -> None:
+    with pytest.raises(InputError, match="queries of clip clip-1"):
+        score_clip(FakeModel(), source, "clip-1", [query("1", 10, 5, (1, 1, 9, 9), "clip-2")])
+
+
+def test_worker_processes_give_the_same_scores(source: FrameSource) -> None:
+    cfg = ScoringConfig(batch_size=4, num_workers=2, progress=False)
+    model = FakeModel()
+    red, green = score_clip(model, source, "clip-1", [RED_Q, GREEN_Q], cfg)
+    base = score_clip(FakeModel(), source, "clip-1", [RED_Q, GREEN_Q], QUIET)
+    assert sorted(model.detector.seen) == list(range(N_FRAMES))
+    np.testing.assert_allclose(red.scores, base[0].scores, rtol=1e-6)
+    np.testing.assert_allclose(green.boxes, base[1].boxes)
+
+
+def test_bad_config() -> None:
+    with pytest.raises(InputError, match="scoring config: batch_size"):
+        ScoringConfig(batch_size=0)
