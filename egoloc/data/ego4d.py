@@ -123,14 +123,12 @@ def _float(value: Any, source: PathLike, field: str, positive: bool = False) -> 
 
 def _xyz(value: Any, source: PathLike, field: str, positive: bool = False) -> np.ndarray:
     value = _dict(value, source, field, "an object {x, y, z}")
-    out = np.array(
+    return np.array(
         [
             _float(_get(value, a, source, field, "a number"), source, _field(field, a), positive)
             for a in "xyz"
         ]
     )
-    out.setflags(write=False)
-    return out
 
 
 def _readonly(values: Any, shape: tuple[int, ...], source: str, field: str) -> np.ndarray:
@@ -224,7 +222,7 @@ def _walk(raw: Any, source: PathLike) -> _Walk:
 def _source_of(data: PathLike | Mapping[str, Any]) -> tuple[Any, PathLike | str, Path | None]:
     """(raw JSON, name for messages, path or None) of a path or an already-read JSON object."""
     if isinstance(data, Mapping):
-        return data, "<in-memory VQ3D JSON>", None
+        return data, "<in-memory JSON>", None
     return read_json(data), data, Path(data)
 
 
