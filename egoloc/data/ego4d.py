@@ -166,7 +166,6 @@ class _Walk:
     split: str | None
     clips: list[tuple[dict, str, dict, str]]  # (video, its field path, clip, its field path)
     sites: list[_Site]
-    n_annotations: int
     n_placeholders: int
 
 
@@ -178,7 +177,7 @@ def _walk(raw: Any, source: PathLike) -> _Walk:
     clips: list[tuple[dict, str, dict, str]] = []
     sites: list[_Site] = []
     seen: set[str] = set()
-    n_annotations = n_placeholders = 0
+    n_placeholders = 0
     for vi, video in enumerate(videos):
         vfield = _field("videos", vi)
         video = _dict(video, source, vfield)
@@ -189,7 +188,8 @@ def _walk(raw: Any, source: PathLike) -> _Walk:
         for ci, clip in enumerate(vclips):
             cfield = _field(vfield + ".clips", ci)
             clip = _dict(clip, source, cfield)
-            uid = _str(_get(clip, "clip_uid", source, cfield, "a clip uid"), source, cfield)
+            uid = _get(clip, "clip_uid", source, cfield, "a clip uid")
+            uid = _str(uid, source, cfield + ".clip_uid")
             if uid in seen:
                 raise InputError(source, cfield + ".clip_uid", "clip uids unique in the file", uid)
             seen.add(uid)
@@ -197,7 +197,6 @@ def _walk(raw: Any, source: PathLike) -> _Walk:
             afield = cfield + ".annotations"
             annotations = _list(_get(clip, "annotations", source, cfield, "a list"), source, afield)
             for ai, annotation in enumerate(annotations):
-                n_annotations += 1
                 field = _field(afield, ai)
                 annotation = _dict(annotation, source, field)
                 if not annotation:
@@ -216,7 +215,7 @@ def _walk(raw: Any, source: PathLike) -> _Walk:
     if len(splits) > 1:
         raise InputError(source, "videos[].split", "one split for the whole file", sorted(splits))
     split = splits.pop() if splits else None
-    return _Walk(split, clips, sites, n_annotations, n_placeholders)
+    return _Walk(split, clips, sites, n_placeholders)
 
 
 def _source_of(data: PathLike | Mapping[str, Any]) -> tuple[Any, PathLike | str, Path | None]:
@@ -265,10 +264,12 @@ class FrameBox:
 
     @property
     def width(self) -> float:
+        """``x2 - x1``, pixels."""
         return self.x2 - self.x1
 
     @property
     def height(self) -> float:
+        """``y2 - y1``, pixels."""
         return self.y2 - self.y1
 
     @classmethod
@@ -487,6 +488,7 @@ class VQ2DFile:
 
     @cached_property
     def by_key(self) -> dict[QueryKey, VQ2DQuery]:
+        """The queries by key."""
         return {q.key: q for q in self.queries}
 
     @cached_property
@@ -612,6 +614,7 @@ class VQ3DQuery:
 
     @property
     def is_annotated(self) -> bool:
+        """Whether the query has its two 3D boxes (ground truth)."""
         return self.box1 is not None and self.box2 is not None
 
     def to_ego4d(self) -> dict[str, Any]:
@@ -670,6 +673,7 @@ class VQ3DFile:
 
     @cached_property
     def by_key(self) -> dict[QueryKey, VQ3DQuery]:
+        """The queries by key."""
         return {q.key: q for q in self.queries}
 
     @property
@@ -780,12 +784,19 @@ def write_vq3d(
         split: the ``split`` of every video.
         description: the file's ``description``.
     """
+    by_clip = _group(queries)
+    for qs in by_clip.values():
+        odd = next(
+            (q for q in qs if (q.video_uid, q.scan_uid) != (qs[0].video_uid, qs[0].scan_uid)), None
+        )
+        if odd is not None:
+            raise InputError(path, str(odd.key), "the video_uid and scan_uid of its clip's queries")
     entries = (
         (
             ClipInfo(uid, qs[0].video_uid, scan_uid=qs[0].scan_uid),
             [(q.key, q.annotation_uid, q.to_ego4d()) for q in qs],
         )
-        for uid, qs in _group(queries).items()
+        for uid, qs in by_clip.items()
     )
     header = {"version": "1", "description": description}
     write_json(path, _assemble(entries, split, header, path))
@@ -1035,6 +1046,7 @@ class FisheyeIntrinsics:
         return np.array([self.f, self.cx, self.cy, self.k1, self.k2], dtype=np.float64)
 
     def to_ego4d(self) -> dict[str, float]:
+        """The file's ``{f, cx, cy, k1, k2}`` (the resolution is the key around it)."""
         return {"f": self.f, "cx": self.cx, "cy": self.cy, "k1": self.k1, "k2": self.k2}
 
 

@@ -17,6 +17,7 @@ from egoloc.data.ego4d import (
     FrameBox,
     Prediction,
     QueryKey,
+    VQ3DQuery,
     fill_vq3d_template,
     link_vq3d_to_vq2d,
     load_intrinsics,
@@ -271,7 +272,7 @@ def test_zero_size_box(ego4d_dir: Path, tmp_path: Path) -> None:
 @pytest.mark.parametrize(
     ("edit", "field"),
     [
-        (lambda d: d["videos"][1]["clips"][0].update(clip_uid=7), "videos[1].clips[0]"),
+        (lambda d: d["videos"][1]["clips"][0].update(clip_uid=7), "videos[1].clips[0].clip_uid"),
         (lambda d: d["videos"][2].update(clips={}), "videos[2].clips"),
         (lambda d: d["videos"][0]["clips"][0]["annotations"].append({"x": 1}), "annotations[2]"),
         (
@@ -485,3 +486,17 @@ def test_renderings_malformed_line(ego4d_dir: Path, tmp_path: Path, bad: str) ->
     path.write_text("\n".join(lines) + "\n")
     with pytest.raises(InputError, match="r.txt: line 3"):
         load_renderings(path)
+
+
+def test_writers_refuse_inconsistent_records(ego4d_dir: Path, tmp_path: Path) -> None:
+    vq3d = load_vq3d(ego4d_dir / VQ3D)
+    a, b = vq3d.queries[0], vq3d.queries[1]  # same clip
+    moved = VQ3DQuery(b.key, b.video_uid, "another scan", b.object_title, b.box1, b.box2)
+    with pytest.raises(InputError, match="scan_uid"):
+        write_vq3d(tmp_path / "x.json", [a, moved], split="val")
+    vq2d = load_vq2d(ego4d_dir / VQ2D)
+    with pytest.raises(InputError, match="ClipInfo"):
+        write_vq2d(tmp_path / "y.json", vq2d.queries, {}, split="val")
+    with pytest.raises(InputError, match="both 3D boxes"):
+        VQ3DQuery(a.key, a.video_uid, a.scan_uid, a.object_title, a.box1, None)
+    assert not (tmp_path / "x.json").exists() and not (tmp_path / "y.json").exists()
