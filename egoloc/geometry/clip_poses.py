@@ -1,0 +1,115 @@
+"""The pose stage of one clip: intrinsics, reconstruction, localisation, registration.
+
+:func:`pose_clip` chains the steps, each one call::
+
+    camera = calibrate(frames, work_dir / "calibration", conf)   # unless intrinsics are given
+    poses = reconstruct(frames, work_dir / "sfm", conf, camera)  # mapper + localised frames
+    poses = register(poses, renderings, work_dir / "sfm", conf)  # to the scan frame (metres)
+    poses.save(work_dir)                                         # poses.json + poses.npz
+
+and is skipped when ``work_dir/poses.json`` exists with the same settings hash (settings,
+intrinsics, frame files, renderings). A clip that cannot be posed (too few sharp frames to
+calibrate, nothing reconstructed, unreadable frames) is saved as a :class:`ClipPoses` whose
+``failure`` says why and whose frames all have source ``"none"``; renderings that do not
+register leave the poses in reconstruction units with ``failure`` set. Either way other clips
+are unaffected, and an interrupted run resumes from the steps it finished
+(:class:`egoloc.geometry.sfm.StepLog`).
+
+The result type and the settings are re-exported here: ``from egoloc.geometry.clip_poses
+import ClipPoses, SfMConfig, pose_clip``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import os
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+from egoloc.errors import InputError
+from egoloc.geometry.calibration import calibrate
+from egoloc.geometry.camera import Camera
+from egoloc.geometry.registration import ReferenceRenderings, register
+from egoloc.geometry.sfm import POSES_JSON, ClipPoses, SfMConfig, SfMFailure, reconstruct
+from egoloc.utils.io import read_json, settings_hash
+
+log = logging.getLogger("egoloc.poses")
+
+__all__ = ["ClipPoses", "ReferenceRenderings", "SfMConfig", "pose_clip", "pose_settings_hash"]
+
+
+def pose_settings_hash(
+    frames: Sequence[tuple[int, str | os.PathLike[str]]],
+    renderings: ReferenceRenderings | None,
+    conf: SfMConfig,
+    camera: Camera | None,
+) -> str:
+    """The fingerprint a cached result must carry to be reused."""
+    return settings_hash(
+        conf,
+        None if camera is None else camera.to_dict(),
+        sorted((int(fn), str(p)) for fn, p in frames),
+        None if renderings is None else renderings.fingerprint(),
+    )
+
+
+def pose_clip(
+    frames: Sequence[tuple[int, str | os.PathLike[str]]],
+    renderings: ReferenceRenderings | None,
+    work_dir: str | os.PathLike[str],
+    conf: SfMConfig,
+    camera: Camera | None = None,
+    overwrite: bool = False,
+) -> ClipPoses:
+    """Pose every frame of a clip and register it to the scan frame, with caching.
+
+    Args:
+        frames: ``(frame number, image path)`` of the clip's frames.
+        renderings: the scan's reference renderings; ``None`` to stay in reconstruction units.
+        work_dir: the clip's folder for this stage.
+        conf: settings.
+        camera: the frames' intrinsics (Ego4D's per-scan file); ``None`` to self-calibrate.
+        overwrite: recompute even when a cached result with the same settings exists.
+
+    Returns:
+        The clip's poses (also saved in ``work_dir``); check ``failure`` and ``registered``.
+    """
+    work_dir = Path(work_dir)
+    key = pose_settings_hash(frames, renderings, conf, camera)
+    cached = work_dir / POSES_JSON
+    if not overwrite and cached.is_file():
+        try:
+            if read_json(cached).get("settings_hash") == key:
+                log.info("%s: poses cached", work_dir)
+                return ClipPoses.load(work_dir)
+        except (InputError, AttributeError):
+            log.warning("%s: unreadable cached poses, posing again", cached)
+    t = time.perf_counter()
+    timings: dict[str, float] = {}
+    try:
+        if camera is None:
+            camera = calibrate(frames, work_dir / "calibration", conf)
+            timings["calibration"] = time.perf_counter() - t
+        poses = reconstruct(frames, work_dir / "sfm", conf, camera)
+        if renderings is not None:
+            poses = register(poses, renderings, work_dir / "sfm", conf)
+    except (SfMFailure, InputError) as e:
+        log.error("%s: clip not posed: %s", work_dir, e)
+        poses = ClipPoses.unposed([fn for fn, _ in frames], camera, failure=str(e))
+    timings.update(poses.timings)
+    timings["total"] = time.perf_counter() - t
+    poses = dataclasses.replace(poses, timings=timings, settings_hash=key)
+    poses.save(work_dir)
+    summary = poses.summary()
+    log.info(
+        "%s: %d/%d frames posed (%d mapper, %d localised), %s",
+        work_dir,
+        summary["mapper"] + summary["localized"],
+        summary["frames"],
+        summary["mapper"],
+        summary["localized"],
+        "registered" if poses.registered else f"not registered ({poses.failure})",
+    )
+    return poses

@@ -1,0 +1,393 @@
+"""Registration of a clip's reconstruction to the scan frame through reference renderings.
+
+A scan comes with renderings of known camera centres (``name X Y Z`` lines, scan frame,
+metres; :func:`egoloc.data.ego4d.load_renderings`). Each rendering is localised in the clip's
+reconstruction like an unregistered frame (:func:`egoloc.geometry.sfm.localize_images`: its
+matches to posed frames give 2D-3D correspondences; the focal length is estimated when the
+renderings' intrinsics are unknown). A robust Sim3 from the localised centres to the given
+ones (RANSAC, ``SfMConfig.reg_max_error`` metres) then maps poses and points to the scan
+frame; the residual is the RMS distance over its inliers. A model of the clip registered by
+fewer than ``SfMConfig.reg_min_renderings`` renderings is not registered: when no model is,
+the clip's registration fails (its poses stay in reconstruction units, ``failure`` says why);
+when another model is, its frames lose their poses (they are in no common frame).
+
+Rendering images appear in the clip's database as ``renderings/<name>``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import os
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from pycolmap import image_pair_to_pair_id
+
+from egoloc.data.ego4d import load_renderings
+from egoloc.geometry.camera import Camera
+from egoloc.geometry.pose import Sim3, estimate_sim3_ransac
+from egoloc.geometry.sfm import (
+    ClipPoses,
+    Localization,
+    SfMConfig,
+    extract_features,
+    frame_images,
+    image_ids_by_name,
+    image_size,
+    link_images,
+    localize_images,
+    match_pairs,
+    open_database,
+)
+
+log = logging.getLogger("egoloc.registration")
+
+RENDERINGS_FOLDER = "renderings"
+
+
+@dataclass(frozen=True)
+class ReferenceRenderings:
+    """Reference renderings of a scan.
+
+    Attributes:
+        images_dir: the folder of the rendering images.
+        centres: ``(image name, camera centre (3,))`` in the scan frame, metres.
+        camera: the renderings' intrinsics, if known (else their focal length is estimated).
+    """
+
+    images_dir: Path
+    centres: tuple[tuple[str, np.ndarray], ...]
+    camera: Camera | None = None
+
+    @classmethod
+    def load(
+        cls,
+        list_path: str | os.PathLike[str],
+        images_dir: str | os.PathLike[str],
+        camera: Camera | None = None,
+    ) -> ReferenceRenderings:
+        """Read a ``name X Y Z`` list (:func:`egoloc.data.ego4d.load_renderings`)."""
+        return cls(Path(images_dir), tuple(load_renderings(list_path)), camera)
+
+    def fingerprint(self) -> list[Any]:
+        """What the registration depends on, for settings hashes."""
+        return [
+            str(self.images_dir),
+            [(name, np.asarray(c).tolist()) for name, c in self.centres],
+            None if self.camera is None else self.camera.to_dict(),
+        ]
+
+
+@dataclass(frozen=True)
+class Registration:
+    """The outcome of registering one model of a clip.
+
+    Attributes:
+        model_id: the model.
+        sim3: reconstruction to scan frame, ``None`` when it failed.
+        residual: RMS centre distance over the inliers, metres.
+        names: the renderings localised against this model.
+        errors: their centre errors after the Sim3, metres, shape ``(R,)``.
+        inliers: which of them the Sim3 fits, shape ``(R,)``.
+        failure: why it failed, in words.
+    """
+
+    model_id: int
+    sim3: Sim3 | None
+    residual: float | None
+    names: list[str]
+    errors: np.ndarray
+    inliers: np.ndarray
+    failure: str | None = None
+
+
+def _rendering_items(renderings: ReferenceRenderings) -> tuple[list[tuple[str, Path]], int]:
+    """``(database name, path)`` of the renderings whose image exists, and the count missing."""
+    items, missing = [], 0
+    for name, _ in renderings.centres:
+        path = renderings.images_dir / name
+        if path.is_file():
+            items.append((f"{RENDERINGS_FOLDER}/{name}", path))
+        else:
+            missing += 1
+    if missing:
+        log.warning(
+            "%d of %d rendering images are missing in %s",
+            missing,
+            len(renderings.centres),
+            renderings.images_dir,
+        )
+    return items, missing
+
+
+def _rendering_camera(renderings: ReferenceRenderings, first: Path) -> Camera:
+    """The renderings' intrinsics, or a pinhole guess (focal length = image width) that the
+    localisation replaces by an estimate."""
+    if renderings.camera is not None:
+        return renderings.camera
+    width, height = image_size(first)
+    return Camera(
+        "SIMPLE_PINHOLE",
+        width,
+        height,
+        np.array([float(max(width, height)), width / 2.0, height / 2.0]),
+    )
+
+
+def _keyframes(poses: ClipPoses, count: int) -> list[int]:
+    """Up to ``count`` posed frames spread evenly over the clip, per model."""
+    chosen: list[int] = []
+    for model in np.unique(poses.model_id[poses.model_id >= 0]):
+        fns = poses.frame_numbers[poses.model_id == model]
+        take = np.unique(np.linspace(0, len(fns) - 1, min(count, len(fns))).round().astype(int))
+        chosen.extend(int(f) for f in fns[take])
+    return chosen
+
+
+def match_renderings(
+    db_path: Path, names: Sequence[str], poses: ClipPoses, conf: SfMConfig
+) -> None:
+    """Match renderings to the clip's posed frames: first to evenly spread keyframes, then to
+    the posed frames around the ``conf.reg_top_refs`` keyframes each matched best."""
+    frames = frame_images(db_path)
+    keyframes = [fn for fn in _keyframes(poses, conf.reg_keyframes) if fn in frames]
+    match_pairs(db_path, [(r, frames[k][1]) for r in names for k in keyframes], conf)
+    posed = np.array([int(f) for f in poses.frame_numbers[poses.posed] if int(f) in frames])
+    if len(keyframes) < 2 or not len(posed):
+        return
+    radius = max(1, int(np.ceil(np.median(np.diff(sorted(keyframes))))))
+    ids = image_ids_by_name(db_path)
+    with open_database(db_path) as db:
+        pair_ids, counts = db.read_two_view_geometry_num_inliers()
+    inliers = dict(zip(pair_ids, counts, strict=True))
+    pairs = []
+    for r in names:
+        scores = np.array(
+            [inliers.get(image_pair_to_pair_id(ids[r], frames[k][0]), 0) for k in keyframes]
+        )
+        for j in np.argsort(-scores, kind="stable")[: conf.reg_top_refs]:
+            if scores[j] > 0:
+                near = posed[np.abs(posed - keyframes[j]) <= radius]
+                pairs.extend((r, frames[int(f)][1]) for f in near)
+    match_pairs(db_path, sorted(set(pairs)), conf)
+
+
+def estimate_registration(
+    model_id: int,
+    names: Sequence[str],
+    centres_reconstruction: np.ndarray,
+    centres_scan: np.ndarray,
+    conf: SfMConfig,
+) -> Registration:
+    """Robust Sim3 from rendering centres in a model to their scan-frame positions.
+
+    Args:
+        model_id: the model the centres are in.
+        names: the renderings.
+        centres_reconstruction: their localised centres, shape ``(R, 3)``.
+        centres_scan: their given centres, shape ``(R, 3)``, metres.
+        conf: ``reg_min_renderings`` (fewest inliers) and ``reg_max_error`` (metres).
+
+    Returns:
+        The registration; ``sim3`` is ``None`` (and ``failure`` says why) when fewer than
+        ``reg_min_renderings`` renderings agree on one Sim3.
+    """
+    names = list(names)
+    n = len(names)
+    src = np.asarray(centres_reconstruction, dtype=np.float64).reshape(-1, 3)
+    dst = np.asarray(centres_scan, dtype=np.float64).reshape(-1, 3)
+    none = np.zeros(n, dtype=bool)
+    if n < conf.reg_min_renderings:
+        return Registration(
+            model_id,
+            None,
+            None,
+            names,
+            np.full(n, np.nan),
+            none,
+            f"{n} renderings localised in model {model_id}, {conf.reg_min_renderings} needed",
+        )
+    try:
+        sim3, inliers, errors = estimate_sim3_ransac(
+            src,
+            dst,
+            threshold=conf.reg_max_error,
+            min_inliers=conf.reg_min_renderings,
+            seed=conf.seed,
+        )
+    except ValueError as e:
+        return Registration(
+            model_id,
+            None,
+            None,
+            names,
+            np.full(n, np.nan),
+            none,
+            f"no Sim3 from the {n} renderings localised in model {model_id}: {e}",
+        )
+    residual = float(np.sqrt(np.mean(errors[inliers] ** 2)))
+    return Registration(model_id, sim3, residual, names, errors, inliers)
+
+
+def apply_registration(poses: ClipPoses, registrations: Sequence[Registration]) -> ClipPoses:
+    """Map the models that registered to the scan frame and unpose the frames of those that
+    did not (when at least one did); the clip's ``sim3`` is that of the model with the most
+    posed frames among the registered ones.
+
+    Returns:
+        The new poses (``units="metres"``), or ``poses`` unchanged when none registered.
+    """
+    done = [r for r in registrations if r.sim3 is not None]
+    if not done:
+        return poses
+    T = poses.T_world_cam.copy()
+    pts = poses.points3d.copy()
+    keep = np.zeros(len(T), dtype=bool)
+    for r in done:
+        rows = poses.model_id == r.model_id
+        T[rows] = r.sim3.apply_pose(T[rows])
+        keep |= rows
+        prow = poses.point_model_id == r.model_id
+        pts[prow] = r.sim3.apply(pts[prow])
+    dropped = poses.posed & ~keep
+    counts = np.array([np.sum(poses.model_id == r.model_id) for r in done])
+    main = done[int(np.argmax(counts))]
+    if dropped.any():
+        log.warning(
+            "%d posed frames dropped: their model did not register to the scan", int(dropped.sum())
+        )
+    registered = dataclasses.replace(
+        poses,
+        T_world_cam=T,
+        points3d=pts,
+        sim3=main.sim3,
+        sim3_residual=main.residual,
+        units="metres",
+    )
+    return registered.unpose(dropped)
+
+
+def register(
+    poses: ClipPoses,
+    renderings: ReferenceRenderings,
+    work_dir: str | os.PathLike[str],
+    conf: SfMConfig,
+) -> ClipPoses:
+    """Register a clip's reconstruction to the scan frame with reference renderings.
+
+    Args:
+        poses: the clip's poses in reconstruction units (:func:`egoloc.geometry.sfm.reconstruct`).
+        renderings: the scan's reference renderings.
+        work_dir: the clip's SfM folder (its ``database.db`` and ``images/``).
+        conf: settings (``reg_*``, features, matching, localisation thresholds).
+
+    Returns:
+        Poses in the scan frame (metres) when registered; otherwise ``poses`` with
+        ``failure`` saying why. ``report["registration"]`` lists every rendering's outcome.
+    """
+    t = time.perf_counter()
+    work_dir = Path(work_dir)
+    db_path = work_dir / "database.db"
+    items, missing = _rendering_items(renderings)
+    report: dict[str, Any] = {"renderings": len(renderings.centres), "images_missing": missing}
+    centres = {
+        f"{RENDERINGS_FOLDER}/{name}": np.asarray(c, dtype=np.float64)
+        for name, c in renderings.centres
+    }
+    if not poses.posed.any() or not items:
+        failure = "no rendering images" if not items else "no posed frames"
+        return _failed(poses, f"registration failed: {failure}", report, t)
+    names = link_images(items, work_dir / "images")
+    camera = _rendering_camera(renderings, items[0][1])
+    with open_database(db_path) as db:
+        have = {im.name for im in db.read_all_images() if db.exists_keypoints(im.image_id)}
+    todo = [n for n in names if n not in have]
+    if todo:
+        extract_features(
+            db_path,
+            work_dir / "images",
+            todo,
+            camera,
+            conf,
+            prior_focal=renderings.camera is not None,
+        )
+    match_renderings(db_path, names, poses, conf)
+    ids = image_ids_by_name(db_path)
+    frames = {fn: image_id for fn, (image_id, _) in frame_images(db_path).items()}
+    found: dict[int, Localization] = localize_images(
+        db_path,
+        [ids[n] for n in names],
+        poses,
+        frames,
+        camera,
+        conf,
+        estimate_focal=renderings.camera is None,
+        desc="localising renderings",
+    )
+    by_id = {ids[n]: n for n in names}
+    registrations = []
+    for model in np.unique(poses.model_id[poses.model_id >= 0]):
+        locs = [(by_id[i], loc) for i, loc in found.items() if loc.model_id == model]
+        registrations.append(
+            estimate_registration(
+                int(model),
+                [n for n, _ in locs],
+                np.array([loc.T_world_cam[:3, 3] for _, loc in locs]).reshape(-1, 3),
+                np.array([centres[n] for n, _ in locs]).reshape(-1, 3),
+                conf,
+            )
+        )
+    report["localized"] = len(found)
+    report["models"] = [
+        {
+            "model_id": r.model_id,
+            "registered": r.sim3 is not None,
+            "residual": r.residual,
+            "scale": None if r.sim3 is None else r.sim3.scale,
+            "renderings": [
+                {
+                    "name": n.split("/", 1)[1],
+                    "error": None if not np.isfinite(e) else float(e),
+                    "inlier": bool(i),
+                }
+                for n, e, i in zip(r.names, r.errors, r.inliers, strict=True)
+            ],
+            "failure": r.failure,
+        }
+        for r in registrations
+    ]
+    if not any(r.sim3 is not None for r in registrations):
+        reasons = "; ".join(r.failure or "" for r in registrations)
+        return _failed(
+            poses,
+            f"registration failed: {len(found)} of {len(names)} renderings localised ({reasons})",
+            report,
+            t,
+        )
+    out = apply_registration(poses, registrations)
+    log.info(
+        "registered: %d renderings localised, residual %.3f m, scale %.4f",
+        len(found),
+        out.sim3_residual,
+        out.sim3.scale,
+    )
+    return dataclasses.replace(
+        out,
+        report={**poses.report, "registration": report},
+        timings={**poses.timings, "registration": time.perf_counter() - t},
+    )
+
+
+def _failed(poses: ClipPoses, failure: str, report: dict[str, Any], t: float) -> ClipPoses:
+    log.error("%s", failure)
+    return dataclasses.replace(
+        poses,
+        failure=failure,
+        report={**poses.report, "registration": report},
+        timings={**poses.timings, "registration": time.perf_counter() - t},
+    )
