@@ -38,7 +38,7 @@ from tqdm.auto import tqdm
 
 from egoloc.data.ego4d import VQ2DQuery
 from egoloc.data.frames import FrameSource
-from egoloc.data.vq2d import image_to_tensor, prepare_crop
+from egoloc.data.vq2d import image_to_tensor
 from egoloc.errors import InputError
 from egoloc.retrieval.result import QueryResponse
 from egoloc.utils.io import atomic_path, settings_hash
@@ -77,12 +77,13 @@ class ScoringConfig:
 
 
 def model_identity(model: RetrievalModel) -> str:
-    """A fingerprint of the model's weights and crop settings (part of the cache key)."""
+    """A fingerprint of the model's weights, detector settings and crop settings (the part of
+    the cache key that says which model made the scores)."""
     digest = hashlib.sha256()
     for name, tensor in sorted(model.state_dict().items()):
         digest.update(name.encode())
         digest.update(tensor.detach().cpu().contiguous().numpy().tobytes())
-    return settings_hash(digest.hexdigest(), model.crop_context, model.crop_size)
+    return settings_hash(digest.hexdigest(), model.detector.config, model.crop)
 
 
 class _ClipFrames(Dataset):
@@ -145,7 +146,7 @@ def _prepare_query(model: RetrievalModel, source: FrameSource, query: VQ2DQuery)
     if int(inside.max()) == int(inside.min()):
         return _Query(query, note=f"blank visual crop: uniform pixels in frame {vc.frame_number}")
     try:
-        crop = prepare_crop(image, box, context=model.crop_context, size=model.crop_size)
+        crop = model.prepare_crop(image, box)
     except InputError as e:
         return _Query(query, note=f"visual crop refused: {e}")
     return _Query(query, crop=crop, scale=scale)
@@ -243,7 +244,7 @@ def score_clip(
         weights = next(model.parameters())
         with torch.inference_mode():
             crops = torch.stack([prepared[i].crop for i in active]).to(weights)
-            q_emb = model.head.embed(model.detector.crop_features(crops))
+            q_emb = model.embed_crops(crops)
         loader = DataLoader(
             _ClipFrames(source, clip_uid, frames[done:].tolist()),
             batch_size=config.batch_size,
@@ -311,8 +312,7 @@ def _score_batch(
     out = model.detector([im.to(device, non_blocking=True) for _, im in batch])
     counts = [len(b) for b in out.boxes]
     if sum(counts):
-        prop_emb = model.head.embed(torch.cat(out.features))
-        per_frame = torch.sigmoid(model.head.logits(q_emb, prop_emb)).float().split(counts, 1)
+        per_frame = model.score(q_emb, torch.cat(out.features)).float().split(counts, 1)
     else:
         per_frame = [None] * len(batch)
     for (frame, _), col, frame_boxes, probs in zip(

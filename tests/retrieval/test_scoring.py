@@ -1,9 +1,10 @@
 """One-pass scoring of a clip: detector sharing, search windows, cache resume, bad input.
 
-The model here is a test double that counts what the detector sees: four fixed proposals (the
-image quadrants) whose feature is their mean colour, and a head whose score is high when a
-proposal's colour (minus the grey background) points the same way as the crop's. Frames are
-written at half the annotation resolution, so every box also goes through the rescaling.
+The model is the real :class:`RetrievalModel` around two test doubles: a detector that records
+every frame it sees and proposes four fixed boxes (the image quadrants) whose feature is their
+mean colour, and a head whose score is high when a proposal's colour (minus the grey background)
+points the same way as the crop's. Frames are written at half the annotation resolution, so
+every box also goes through the rescaling.
 """
 
 from __future__ import annotations
@@ -20,7 +21,9 @@ from torch import nn
 from egoloc.data.ego4d import FrameBox, QueryKey, VQ2DQuery
 from egoloc.data.frames import FrameSource
 from egoloc.errors import InputError
-from egoloc.models.detector import DetectorOutput
+from egoloc.models.detector import DetectorConfig, DetectorOutput, FrozenDetector
+from egoloc.models.module import CropConfig, RetrievalModel
+from egoloc.models.siamese import HeadConfig, SiameseHead
 from egoloc.retrieval.peaks import PeakConfig
 from egoloc.retrieval.scoring import CACHE_NAME, ScoringConfig, score_clip
 
@@ -35,6 +38,8 @@ QUADRANTS = torch.tensor(
 
 class CountingDetector(nn.Module):
     """Proposes the four quadrants; records the frame number written in pixel (0, 0)."""
+
+    config = {"proposals": "quadrants"}
 
     def __init__(self, fail_after: int | None = None) -> None:
         super().__init__()
@@ -74,14 +79,11 @@ class ColourHead(nn.Module):
         return self.gain * query_emb @ prop_emb.T - 5
 
 
-class FakeModel(nn.Module):
-    crop_context = 2
-    crop_size = 16
+class FakeModel(RetrievalModel):
+    """The real :class:`RetrievalModel` around the counting detector and the colour head."""
 
     def __init__(self, fail_after: int | None = None) -> None:
-        super().__init__()
-        self.detector = CountingDetector(fail_after)
-        self.head = ColourHead()
+        super().__init__(CountingDetector(fail_after), ColourHead(), CropConfig(context=2, size=16))
 
 
 def frame_image(f: int) -> np.ndarray:
@@ -273,3 +275,34 @@ def test_worker_processes_give_the_same_scores(source: FrameSource) -> None:
 def test_bad_config() -> None:
     with pytest.raises(InputError, match="scoring config: batch_size"):
         ScoringConfig(batch_size=0)
+
+
+def test_real_detector_and_head(source: FrameSource) -> None:
+    """The real frozen detector and Siamese head (random weights, tiny) on the same clip."""
+    torch.manual_seed(0)
+    detector = FrozenDetector(
+        DetectorConfig(
+            backbone="resnet18",
+            weights=None,
+            num_proposals=16,
+            roi_size=4,
+            min_size=48,
+            max_size=64,
+            fpn_channels=16,
+            returned_layers=(1, 2),
+            anchor_sizes=(8, 16, 32),
+        )
+    )
+    head = SiameseHead(HeadConfig(16, 16, num_blocks=1, hidden=16, embed_dim=8, groups=4))
+    model = RetrievalModel(detector, head, CropConfig(context=2, size=32))
+    seen: list[int] = []
+    detector.register_forward_hook(lambda _m, args, _out: seen.append(len(args[0])))
+    red, green = score_clip(model, source, "clip-1", [RED_Q, GREEN_Q], QUIET)
+    assert sum(seen) == N_FRAMES  # one detector pass for both queries
+    assert red.frames.size == 28 and green.frames.size == 40
+    for r in (red, green):
+        assert np.all((r.scores >= 0) & (r.scores <= 1))
+        b = r.boxes[~np.isnan(r.boxes).any(1)]
+        assert len(b) > 0
+        assert np.all(b[:, :2] >= -1e-3) and np.all(b[:, 2] <= 2 * W + 1e-3)
+        assert np.all(b[:, 3] <= 2 * H + 1e-3) and np.all(b[:, 2:] > b[:, :2])
