@@ -22,6 +22,7 @@ from egoloc.errors import EgolocError
 # name -> (module, one-line help)
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "evaluate": ("egoloc.evaluation", "score VQ3D predictions with the official metric"),
+    "synth": ("egoloc.data.synthetic.cli", "generate a synthetic world as an Ego4D-format dataset"),
 }
 
 

@@ -1,0 +1,11 @@
+"""A synthetic egocentric world written in the Ego4D formats, with full ground truth.
+
+Modules, one per stage: :mod:`~egoloc.data.synthetic.textures` (procedural textures),
+:mod:`~egoloc.data.synthetic.scene` (rooms, furniture, objects, look-alikes),
+:mod:`~egoloc.data.synthetic.trajectory` (egocentric camera paths),
+:mod:`~egoloc.data.synthetic.render` (the CPU ray caster and sensor effects),
+:mod:`~egoloc.data.synthetic.queries` (visual queries from rendered visibility),
+:mod:`~egoloc.data.synthetic.export` (:func:`generate_world`, the dataset writer),
+:mod:`~egoloc.data.synthetic.truth` (reading the ground truth back) and
+:mod:`~egoloc.data.synthetic.cli` (``egoloc synth``).
+"""
