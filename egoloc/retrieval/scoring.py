@@ -38,7 +38,7 @@ from tqdm.auto import tqdm
 
 from egoloc.data.ego4d import VQ2DQuery
 from egoloc.data.frames import FrameSource
-from egoloc.data.vq2d import image_to_tensor
+from egoloc.data.vq2d import image_to_tensor, scaled_box
 from egoloc.errors import InputError
 from egoloc.retrieval.result import QueryResponse
 from egoloc.utils.io import atomic_path, settings_hash
@@ -131,9 +131,7 @@ def _prepare_query(model: RetrievalModel, source: FrameSource, query: VQ2DQuery)
     except InputError as e:
         return _Query(query, note=f"visual crop frame unavailable: {e}")
     h, w = image.shape[:2]
-    sx, sy = w / vc.original_width, h / vc.original_height
-    scale = np.array([sx, sy, sx, sy])
-    x1, y1, x2, y2 = box = vc.xyxy * scale
+    x1, y1, x2, y2 = box = scaled_box(vc, w, h)
     if min(x2, w) - max(x1, 0) < 1 or min(y2, h) - max(y1, 0) < 1:
         return _Query(
             query,
@@ -149,6 +147,7 @@ def _prepare_query(model: RetrievalModel, source: FrameSource, query: VQ2DQuery)
         crop = model.prepare_crop(image, box)
     except InputError as e:
         return _Query(query, note=f"visual crop refused: {e}")
+    scale = np.array([w / vc.original_width, h / vc.original_height] * 2)
     return _Query(query, crop=crop, scale=scale)
 
 
