@@ -200,10 +200,10 @@ class Renderer:
         # the room, from inside: the nearest exit plane
         half = (self.room.size / 2.0).astype(np.float32)
         o = (c - self.room.centre).astype(np.float32)
-        t = [(np.where(d[a] > 0, half[a], -half[a]) - o[a]) * inv[a] for a in range(3)]
+        t = [(np.where(inv[a] > 0, half[a], -half[a]) - o[a]) * inv[a] for a in range(3)]
         axis = _argmin3(*t)
         depth = np.minimum(np.minimum(t[0], t[1]), t[2])
-        side = np.choose(axis, [d[0] > 0, d[1] > 0, d[2] > 0])
+        side = np.choose(axis, [inv[0] > 0, inv[1] > 0, inv[2] > 0])
         tile = (2 * axis + side).astype(np.int32)
         p = [o[a] + depth * d[a] for a in range(3)]
         u, v = _uv(p, axis, side, half, inward=True)
@@ -336,9 +336,11 @@ def _as_map(values: np.ndarray) -> np.ndarray:
 
 
 def _safe_inverse(d: np.ndarray) -> np.ndarray:
-    """``1 / d`` with zeros replaced by a huge finite value (slab tests stay NaN-free)."""
+    """``1 / d`` with near-zeros replaced by a huge finite value of the same sign (``+0`` gives
+    ``+1e12``), so slab tests stay NaN-free; callers pick planes by the sign of the result."""
     with np.errstate(divide="ignore"):
-        return np.where(np.abs(d) > 1e-12, 1.0 / d, np.float32(1e12)).astype(np.float32)
+        huge = np.copysign(np.float32(1e12), d)
+        return np.where(np.abs(d) > 1e-12, 1.0 / d, huge).astype(np.float32)
 
 
 def _argmin3(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:

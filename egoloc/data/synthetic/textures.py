@@ -99,7 +99,7 @@ def _base(
     cells = _octaves(ppm, smallest_m, largest_m)
     lum = value_noise(rng, h, w, cells, 1)
     chroma = value_noise(rng, h, w, cells[len(cells) // 2 :] or cells, 3)
-    img = colour[None, None, :] * (1.0 + amplitude * lum) + 0.25 * amplitude * chroma
+    img = colour[None, None, :] * (1.0 + amplitude * lum) + 0.1 * amplitude * chroma
     return np.clip(img, 0.0, 1.0).astype(np.float32)
 
 
@@ -109,7 +109,12 @@ def _colour_tuple(c: np.ndarray) -> tuple[float, float, float]:
 
 
 def draw_marks(
-    rng: np.random.Generator, img: np.ndarray, ppm: float, density: float, max_size_m: float = 0.15
+    rng: np.random.Generator,
+    img: np.ndarray,
+    ppm: float,
+    density: float,
+    max_size_m: float = 0.15,
+    colourful: float = 0.3,
 ) -> None:
     """Draw random small marks in place: discs, rings, rectangles, strokes and pseudo-text.
 
@@ -119,6 +124,8 @@ def draw_marks(
         ppm: texels per metre.
         density: marks per square metre.
         max_size_m: the largest mark size in metres (sizes are log-uniform from 1 cm).
+        colourful: share of marks in a random colour (the others are a darker shade of the
+            background).
     """
     h, w = img.shape[:2]
     n = int(rng.poisson(density * (h / ppm) * (w / ppm)))
@@ -126,10 +133,10 @@ def draw_marks(
         size = float(np.exp(rng.uniform(np.log(0.01), np.log(max_size_m)))) * ppm
         cx, cy = int(rng.integers(0, w)), int(rng.integers(0, h))
         base = img[min(cy, h - 1), min(cx, w - 1)]
-        if rng.random() < 0.5:
-            colour = np.clip(base * rng.uniform(0.2, 0.6), 0, 1)  # darker than the background
+        if rng.random() >= colourful:
+            colour = np.clip(base * rng.uniform(0.2, 0.7), 0, 1)  # darker than the background
         else:
-            colour = random_colour(rng, rng.uniform(0.3, 0.9), rng.uniform(0.3, 0.95))
+            colour = random_colour(rng, rng.uniform(0.2, 0.7), rng.uniform(0.3, 0.9))
         col = _colour_tuple(colour)
         thick = max(1, int(round(size * rng.uniform(0.05, 0.2))))
         r = max(1, int(size / 2))
@@ -223,8 +230,8 @@ def wall_texture(rng: np.random.Generator, h: int, w: int, ppm: float) -> np.nda
         ``(h, w, 3)`` uint8.
     """
     paint = random_colour(rng, rng.uniform(0.05, 0.35), rng.uniform(0.55, 0.85))
-    img = _base(rng, h, w, ppm, paint, 0.18, 0.005, 1.5)
-    draw_marks(rng, img, ppm, density=60.0, max_size_m=0.2)
+    img = _base(rng, h, w, ppm, paint, 0.14, 0.005, 1.5)
+    draw_marks(rng, img, ppm, density=30.0, max_size_m=0.2, colourful=0.25)
     wall_m = w / ppm
     for _ in range(int(rng.poisson(wall_m / 1.1)) + 1):
         ph = int(rng.uniform(0.25, 0.9) * ppm)
@@ -249,7 +256,7 @@ def floor_texture(rng: np.random.Generator, h: int, w: int, ppm: float) -> np.nd
         img = wood(rng, h, w, ppm, along_rows=rng.random() < 0.5)
     else:
         img = _tiles(rng, h, w, ppm)
-    draw_marks(rng, img, ppm, density=40.0, max_size_m=0.12)
+    draw_marks(rng, img, ppm, density=20.0, max_size_m=0.12, colourful=0.05)
     return _to_uint8(img)
 
 
@@ -324,7 +331,7 @@ def ceiling_texture(rng: np.random.Generator, h: int, w: int, ppm: float) -> np.
         cv2.line(img, (k, 0), (k, h - 1), line, max(1, int(0.01 * ppm)))
     for k in range(0, h, panel):
         cv2.line(img, (0, k), (w - 1, k), line, max(1, int(0.01 * ppm)))
-    draw_marks(rng, img, ppm, density=25.0, max_size_m=0.3)
+    draw_marks(rng, img, ppm, density=10.0, max_size_m=0.3, colourful=0.1)
     return _to_uint8(img)
 
 
@@ -345,7 +352,7 @@ def furniture_texture(
     """
     if style == "wood":
         img = wood(rng, h, w, ppm, along_rows=w >= h)
-        draw_marks(rng, img, ppm, density=30.0, max_size_m=0.08)
+        draw_marks(rng, img, ppm, density=30.0, max_size_m=0.08, colourful=0.1)
     elif style == "stone":
         base = random_colour(rng, rng.uniform(0.0, 0.3), rng.uniform(0.3, 0.8))
         img = _base(rng, h, w, ppm, base, 0.35, 0.002, 0.5)
@@ -353,11 +360,11 @@ def furniture_texture(
         xs, ys = rng.integers(0, w, n), rng.integers(0, h, n)
         img[ys, xs] *= rng.uniform(0.2, 1.8, (n, 1)).astype(np.float32)
         img = np.clip(cv2.GaussianBlur(img, (0, 0), 0.6), 0, 1)
-        draw_marks(rng, img, ppm, density=30.0, max_size_m=0.06)
+        draw_marks(rng, img, ppm, density=30.0, max_size_m=0.06, colourful=0.1)
     elif style == "painted":
         base = random_colour(rng, rng.uniform(0.2, 0.7), rng.uniform(0.4, 0.85))
         img = _base(rng, h, w, ppm, base, 0.2, 0.005, 0.6)
-        draw_marks(rng, img, ppm, density=80.0, max_size_m=0.1)
+        draw_marks(rng, img, ppm, density=50.0, max_size_m=0.1, colourful=0.2)
     else:
         raise ValueError(f"furniture_texture: unknown style {style!r}")
     return _to_uint8(img)
