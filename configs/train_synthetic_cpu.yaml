@@ -1,0 +1,74 @@
+# Siamese head on the synthetic world, on a CPU (see egoloc/assets/README.md for the recipe).
+# python train.py fit --config configs/train_synthetic_cpu.yaml
+seed_everything: 0
+trainer:
+  accelerator: cpu
+  devices: 1
+  max_steps: 1500
+  val_check_interval: 500
+  check_val_every_n_epoch: null
+  log_every_n_steps: 25
+  logger:
+    class_path: lightning.pytorch.loggers.CSVLogger
+    init_args:
+      save_dir: runs
+      name: synthetic_cpu
+  callbacks:
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args:
+        monitor: val/top1_accuracy
+        mode: max
+        save_last: true
+        filename: "step{step}-top1{val/top1_accuracy:.3f}"
+        auto_insert_metric_name: false
+    - class_path: lightning.pytorch.callbacks.LearningRateMonitor
+      init_args:
+        logging_interval: step
+model:
+  detector:
+    backbone: resnet18
+    weights: asset:detector_synthetic.pt
+    num_proposals: 100
+    roi_size: 7
+    min_size: 240
+    max_size: 320
+    fpn_channels: 64
+    returned_layers: [1, 2, 3]
+    anchor_sizes: [16, 32, 64, 128]
+    aspect_ratios: [0.5, 1.0, 2.0]
+    pre_nms_top_n: 600
+    nms_threshold: 0.7
+  head:
+    in_channels: 64
+    channels: 64
+    num_blocks: 4
+    hidden: 1024
+    embed_dim: 256
+    groups: 16
+  crop:
+    context: 8
+    size: 64
+  loss:
+    iou_threshold: 0.5
+    proposals_per_sample: 48
+    num_negatives: 64
+    positive_fraction: 0.25
+    cross_batch_negatives: true
+  optim:
+    name: sgd
+    lr: 0.02
+    momentum: 0.9
+    weight_decay: 0.0001
+    warmup_steps: 100
+    milestones: [1000]
+    gamma: 0.1
+data:
+  train: [data/synthetic_train]
+  val: [data/synthetic_val]
+  batch_size: 16
+  num_workers: 0
+  max_frames_per_track: 12
+  crop_variants: 8
+  cache: memory
+  cache_dtype: float16
+  seed: 0

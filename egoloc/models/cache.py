@@ -1,0 +1,231 @@
+"""The feature cache: the detector is frozen, so what it makes of a training frame never
+changes; compute it once and train the head from the cache, never re-running the backbone.
+
+What is cached, per training set (all tensors of one entry in one dict):
+
+- ``frame/<frame>``: ``boxes (P, 4)`` float32 and ``feats (P, C, S, S)``: the frame's top-P
+  proposals by objectness (P = the head's ``proposals_per_sample``) and their p3 features;
+- ``gt/<sample>``: ``feat (C, S, S)``: the feature of the sample's ground-truth box;
+- ``crop/<query>_<variant>``: ``feat (C, S, S)``: each fixed crop variant of each query.
+
+Features are stored in ``dtype`` (float16 halves the size) and come back as float32. The cache
+lives in memory, or on disk as one ``torch.save`` file per entry under
+``directory/<fingerprint>/``, where the fingerprint hashes the detector (config and weights),
+P, the crop settings and the sample list: a cache made with other settings is never read.
+Size: ``frames x P x C x S x S x bytes`` (+ one ``C x S x S`` per sample and crop variant);
+:meth:`FeatureCache.nbytes` reports it.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections import defaultdict
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import torch
+from torch import Tensor
+from torch.utils.data import Dataset
+from tqdm import tqdm
+
+from egoloc.utils.io import atomic_path, settings_hash
+
+if TYPE_CHECKING:  # the data module imports this one
+    from egoloc.data.vq2d import VQ2DSamples
+    from egoloc.models.detector import FrozenDetector
+
+log = logging.getLogger("egoloc.models.cache")
+
+DTYPES = {"float16": torch.float16, "float32": torch.float32}
+
+
+class FeatureCache:
+    """A store of named tensor dicts, in memory or on disk.
+
+    Args:
+        fingerprint: identity of the settings the entries were made with.
+        directory: ``None`` for memory, else the folder holding ``<fingerprint>/``.
+        dtype: ``"float16"`` or ``"float32"``, the storage type of features.
+    """
+
+    def __init__(
+        self,
+        fingerprint: str,
+        directory: str | os.PathLike[str] | None = None,
+        dtype: str = "float16",
+    ) -> None:
+        if dtype not in DTYPES:
+            raise ValueError(f"cache dtype must be one of {sorted(DTYPES)}, got {dtype!r}")
+        self.fingerprint = fingerprint
+        self.dtype = DTYPES[dtype]
+        self.directory = None if directory is None else Path(directory) / fingerprint
+        self._memory: dict[str, dict[str, Tensor]] = {}
+
+    def _file(self, name: str) -> Path:
+        assert self.directory is not None
+        return self.directory / (name.replace("/", "__") + ".pt")
+
+    def __contains__(self, name: str) -> bool:
+        return name in self._memory if self.directory is None else self._file(name).is_file()
+
+    def put(self, name: str, tensors: dict[str, Tensor]) -> None:
+        """Store an entry; floating tensors named ``feat*`` are stored in the cache's dtype."""
+        entry = {
+            k: (v.to(self.dtype) if k.startswith("feat") else v).detach().cpu().contiguous().clone()
+            for k, v in tensors.items()
+        }
+        if self.directory is None:
+            self._memory[name] = entry
+            return
+        with atomic_path(self._file(name)) as tmp:
+            torch.save(entry, tmp)
+
+    def get(self, name: str) -> dict[str, Tensor]:
+        """An entry, floating tensors as float32."""
+        if self.directory is None:
+            entry = self._memory[name]
+        else:
+            entry = torch.load(self._file(name), map_location="cpu", weights_only=True)
+        return {k: v.float() if v.is_floating_point() else v for k, v in entry.items()}
+
+    def nbytes(self) -> int:
+        """Bytes held (memory) or on disk."""
+        if self.directory is None:
+            return sum(
+                v.numel() * v.element_size() for e in self._memory.values() for v in e.values()
+            )
+        return sum(f.stat().st_size for f in self.directory.glob("*.pt"))
+
+
+def cache_fingerprint(
+    dataset: VQ2DSamples, detector: FrozenDetector, proposals_per_sample: int
+) -> str:
+    """Hash of everything a cached entry depends on."""
+    samples = [(str(q.key), q.crop.frame_number, q.crop.xyxy.tolist()) for q in dataset.queries] + [
+        (s.query, s.box.frame_number, s.box.xyxy.tolist()) for s in dataset.samples
+    ]
+    return settings_hash(
+        detector.config,
+        detector.fingerprint,
+        proposals_per_sample,
+        dataset.context,
+        dataset.size,
+        dataset.augment,
+        dataset.crop_variants,
+        dataset.seed,
+        samples,
+    )
+
+
+def fill_cache(
+    cache: FeatureCache,
+    dataset: VQ2DSamples,
+    detector: FrozenDetector,
+    proposals_per_sample: int,
+    batch_size: int = 8,
+) -> list[int]:
+    """Compute what is missing from the cache; return the indices of the usable samples.
+
+    A sample whose frame or crop cannot be read is left out (counted in a warning).
+    """
+    by_frame: dict[str, list[int]] = defaultdict(list)
+    for i in range(len(dataset)):
+        by_frame[dataset.frame_key(i)].append(i)
+    todo = [k for k in by_frame if f"frame/{k}" not in cache]
+    bad: set[int] = set()
+    device = next(detector.parameters()).device
+    for start in tqdm(range(0, len(todo), batch_size), desc="caching frames", disable=not todo):
+        keys = todo[start : start + batch_size]
+        images, gts, kept = [], [], []
+        for key in keys:
+            frame = dataset.read_frame(by_frame[key][0])
+            if frame is None:
+                bad.update(by_frame[key])
+                continue
+            h, w = frame[0].shape[-2:]
+            images.append(frame[0].to(device))
+            gts.append(torch.stack([dataset.gt_box(i, w, h) for i in by_frame[key]]).to(device))
+            kept.append(key)
+        if not images:
+            continue
+        out = detector(images, extra_boxes=gts)
+        for j, key in enumerate(kept):
+            p = proposals_per_sample
+            cache.put(f"frame/{key}", {"boxes": out.boxes[j][:p], "feats": out.features[j][:p]})
+            for i, feat, box in zip(by_frame[key], out.extra_features[j], gts[j], strict=True):
+                cache.put(f"gt/{i}", {"feat": feat, "box": box})
+    crops = [
+        (q, v)
+        for q in range(len(dataset.queries))
+        for v in range(dataset.crop_variants)
+        if f"crop/{q}_{v}" not in cache
+    ]
+    bad_queries: set[int] = set()
+    for start in tqdm(
+        range(0, len(crops), batch_size * 4), desc="caching crops", disable=not crops
+    ):
+        chunk = crops[start : start + batch_size * 4]
+        tensors = [dataset.crop(q, v) for q, v in chunk]
+        bad_queries.update(q for (q, _), t in zip(chunk, tensors, strict=True) if t is None)
+        good = [(qv, t) for qv, t in zip(chunk, tensors, strict=True) if t is not None]
+        if not good:
+            continue
+        feats = detector.crop_features(torch.stack([t for _, t in good]).to(device))
+        for ((q, v), _), feat in zip(good, feats, strict=True):
+            cache.put(f"crop/{q}_{v}", {"feat": feat})
+    usable = [
+        i
+        for i in range(len(dataset))
+        if i not in bad and dataset.samples[i].query not in bad_queries and f"gt/{i}" in cache
+    ]
+    if len(usable) < len(dataset):
+        log.warning(
+            "feature cache: %d of %d samples unusable (unreadable frame or crop)",
+            len(dataset) - len(usable),
+            len(dataset),
+        )
+    log.info(
+        "feature cache: %d frames, %d samples, %.1f MB",
+        len(by_frame),
+        len(usable),
+        cache.nbytes() / 1e6,
+    )
+    return usable
+
+
+class CachedSamples(Dataset):
+    """The items of a :class:`VQ2DSamples` taken from a filled :class:`FeatureCache`.
+
+    An item: ``prop_boxes (P, 4)``, ``prop_feats (P, C, S, S)``, ``gt_feat (C, S, S)``,
+    ``crop_feat (C, S, S)``, ``gt_box (4,)``, ``group``, ``query``. The crop variant is drawn as
+    :class:`VQ2DSamples` draws it.
+    """
+
+    def __init__(self, dataset: VQ2DSamples, cache: FeatureCache, usable: list[int]) -> None:
+        self.dataset = dataset
+        self.cache = cache
+        self.usable = usable
+
+    def __len__(self) -> int:
+        return len(self.usable)
+
+    def get(self, index: int, variant: int) -> dict[str, Tensor]:
+        """Item ``index`` (of the usable samples) with crop ``variant``."""
+        i = self.usable[index]
+        s = self.dataset.samples[i]
+        q = self.dataset.queries[s.query]
+        frame = self.cache.get(f"frame/{self.dataset.frame_key(i)}")
+        gt = self.cache.get(f"gt/{i}")
+        return {
+            "prop_boxes": frame["boxes"],
+            "prop_feats": frame["feats"],
+            "gt_feat": gt["feat"],
+            "crop_feat": self.cache.get(f"crop/{s.query}_{variant}")["feat"],
+            "gt_box": gt["box"],
+            "group": torch.tensor(q.group),
+            "query": torch.tensor(s.query),
+        }
+
+    def __getitem__(self, index: int) -> dict[str, Tensor]:
+        return self.get(index, self.dataset.draw_variant())

@@ -1,0 +1,501 @@
+"""Training the Siamese head with Lightning, and the trained model for retrieval.
+
+:class:`SiameseModule` holds the frozen detector and the head. A training step scores every
+query of the batch against every candidate of the batch (each sample's top
+``proposals_per_sample`` proposals plus its ground-truth box), labels the pairs and mines hard
+negatives (:mod:`egoloc.models.labels`), and minimises binary cross-entropy over the kept
+pairs. Validation scores all K proposals of each response-track frame and reports
+``top1_accuracy`` (the best-scored proposal has IoU >= 0.5 with the object), ``proposal_recall``
+(some proposal has) and ``ap`` (average precision of all (query, proposal) pairs).
+
+Checkpoints hold the head, the optimiser state and the settings, not the frozen detector's
+weights: the detector is rebuilt from its config (``"coco"``, a file, ``"asset:NAME"``) and its
+weights' fingerprint must match the one recorded at training time. :func:`export_checkpoint`
+slims a checkpoint to the head in float16 (what ships in ``egoloc/assets``) and
+:func:`load_retrieval_model` turns either into a :class:`RetrievalModel` for inference.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from lightning import LightningModule
+from torch import Tensor, nn
+
+from egoloc.data.vq2d import prepare_crop
+from egoloc.errors import InputError
+from egoloc.models.detector import ASSETS_DIR, DetectorConfig, FrozenDetector, read_checkpoint
+from egoloc.models.labels import average_precision, label_matrix, retrieval_hits, select_terms
+from egoloc.models.siamese import HeadConfig, SiameseHead
+from egoloc.utils.io import atomic_path
+
+log = logging.getLogger("egoloc.models.module")
+
+DEFAULT_CHECKPOINT = ASSETS_DIR / "siamese_synthetic.pt"
+EXPORT_FORMAT = "egoloc-retrieval-model"
+
+
+@dataclass
+class CropConfig:
+    """Visual crop preprocessing (:func:`egoloc.data.vq2d.prepare_crop`).
+
+    Args:
+        context: pixels added around the box (the paper: 16).
+        size: side of the square crop (the paper: 256).
+    """
+
+    context: int = 16
+    size: int = 256
+
+
+@dataclass
+class LossConfig:
+    """Targets and mining of the training loss.
+
+    Args:
+        iou_threshold: IoU with the ground truth at or above which a proposal is positive.
+        proposals_per_sample: top proposals (by objectness) of each training frame used as
+            candidates (and cached); the ground-truth box is added to them.
+        num_negatives: hardest negatives kept per query.
+        positive_fraction: at most this share of a query's terms are positives.
+        cross_batch_negatives: other videos' proposals in the batch are negatives too.
+    """
+
+    iou_threshold: float = 0.5
+    proposals_per_sample: int = 256
+    num_negatives: int = 64
+    positive_fraction: float = 0.25
+    cross_batch_negatives: bool = True
+
+
+@dataclass
+class OptimConfig:
+    """Optimiser and learning-rate schedule (the paper: SGD, lr 0.02, x0.1 at 200k of 300k).
+
+    Args:
+        name: ``"sgd"`` (momentum) or ``"adamw"``.
+        lr: base learning rate.
+        momentum: SGD momentum.
+        weight_decay: weight decay.
+        warmup_steps: linear warm-up from 0.
+        milestones: steps at which the rate is multiplied by ``gamma``.
+        gamma: the factor.
+    """
+
+    name: str = "sgd"
+    lr: float = 0.02
+    momentum: float = 0.9
+    weight_decay: float = 1e-4
+    warmup_steps: int = 1000
+    milestones: tuple[int, ...] = (200_000,)
+    gamma: float = 0.1
+
+    def __post_init__(self) -> None:
+        self.milestones = tuple(int(m) for m in self.milestones)
+        if self.name not in ("sgd", "adamw"):
+            raise InputError("optim config", "name", '"sgd" or "adamw"', self.name)
+
+    def factor(self, step: int) -> float:
+        """The multiplier of ``lr`` at ``step``."""
+        warm = min(1.0, (step + 1) / self.warmup_steps) if self.warmup_steps > 0 else 1.0
+        return warm * self.gamma ** sum(step >= m for m in self.milestones)
+
+
+def _as(cls: type, value: Any) -> Any:
+    """A config dataclass from itself, a dict (as saved in a checkpoint) or ``None``."""
+    if value is None:
+        return cls()
+    if isinstance(value, cls):
+        return value
+    if isinstance(value, dict):
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(value) - names)
+        if unknown:
+            raise InputError(cls.__name__, unknown[0], f"one of {sorted(names)}", value[unknown[0]])
+        return cls(**value)
+    raise InputError(cls.__name__, None, f"a {cls.__name__} or a dict", value)
+
+
+def _check_head_matches(detector: DetectorConfig, head: HeadConfig) -> None:
+    if head.in_channels != detector.fpn_channels:
+        raise InputError(
+            "model config",
+            "head.in_channels",
+            f"{detector.fpn_channels} (the detector's fpn_channels)",
+            head.in_channels,
+        )
+
+
+class SiameseModule(LightningModule):
+    """Frozen detector + trainable Siamese head.
+
+    Args:
+        detector: the frozen detector's settings.
+        head: the head's shape (``in_channels`` must equal the detector's ``fpn_channels``).
+        crop: visual crop preprocessing (handed to the data module by :meth:`setup`).
+        loss: labels and mining.
+        optim: optimiser and schedule.
+        init_from: a checkpoint (Lightning or exported) whose head weights start the training:
+            fine-tuning on new data, with a fresh optimiser.
+        seed: seed of the positive sampling (with the step number).
+    """
+
+    def __init__(
+        self,
+        detector: DetectorConfig | None = None,
+        head: HeadConfig | None = None,
+        crop: CropConfig | None = None,
+        loss: LossConfig | None = None,
+        optim: OptimConfig | None = None,
+        init_from: str | None = None,
+        seed: int = 0,
+    ) -> None:
+        super().__init__()
+        self.detector_config = _as(DetectorConfig, detector)
+        self.head_config = _as(HeadConfig, head)
+        self.crop = _as(CropConfig, crop)
+        self.loss_config = _as(LossConfig, loss)
+        self.optim = _as(OptimConfig, optim)
+        self.seed = seed
+        _check_head_matches(self.detector_config, self.head_config)
+        # plain dicts, so a checkpoint loads with torch.load(weights_only=True)
+        self.save_hyperparameters(
+            {
+                "detector": dataclasses.asdict(self.detector_config),
+                "head": dataclasses.asdict(self.head_config),
+                "crop": dataclasses.asdict(self.crop),
+                "loss": dataclasses.asdict(self.loss_config),
+                "optim": dataclasses.asdict(self.optim),
+                "seed": seed,
+            }
+        )
+        self.detector = FrozenDetector(self.detector_config)
+        self.head = SiameseHead(self.head_config)
+        self.init_from = init_from
+        if init_from is not None:
+            self.head.load_state_dict(_head_state(Path(init_from), self.head))
+            log.info("head initialised from %s", init_from)
+        self._eval_scores: list[Tensor] = []
+        self._eval_labels: list[Tensor] = []
+
+    # ------------------------------------------------------------------ data hookup
+    def _datamodule(self) -> Any:
+        trainer = self._trainer
+        dm = getattr(trainer, "datamodule", None) if trainer is not None else None
+        return dm if hasattr(dm, "attach") else None
+
+    def setup(self, stage: str) -> None:
+        """Hand the crop settings to the data module (datasets without cache)."""
+        dm = self._datamodule()
+        if dm is not None:
+            dm.attach(self.crop.context, self.crop.size)
+
+    def on_fit_start(self) -> None:
+        """Fill the training feature cache, now that the detector is on its device."""
+        dm = self._datamodule()
+        if dm is not None:
+            dm.attach(
+                self.crop.context,
+                self.crop.size,
+                self.detector,
+                self.loss_config.proposals_per_sample,
+            )
+
+    # ------------------------------------------------------------------ steps
+    def _features(
+        self, batch: dict[str, Any], keep: int | None
+    ) -> tuple[list[Tensor], list[Tensor], Tensor, Tensor]:
+        """Proposal boxes and features (top ``keep``), ground-truth and crop features of a
+        batch, from the cache when the batch carries them, else from the detector."""
+        if "prop_feats" in batch:
+            return batch["prop_boxes"], batch["prop_feats"], batch["gt_feat"], batch["crop_feat"]
+        out = self.detector(batch["image"], extra_boxes=[g[None] for g in batch["gt_box"]])
+        boxes = [b[:keep] for b in out.boxes]
+        feats = [f[:keep] for f in out.features]
+        return (
+            boxes,
+            feats,
+            torch.cat(out.extra_features),
+            self.detector.crop_features(batch["crop"]),
+        )
+
+    def compute_loss(self, batch: dict[str, Any], step: int) -> tuple[Tensor, dict[str, float]]:
+        """The training loss of a batch and a few statistics (the positive sampling is seeded
+        by ``seed`` and ``step``)."""
+        cfg = self.loss_config
+        boxes, feats, gt_feats, crop_feats = self._features(batch, cfg.proposals_per_sample)
+        cand_boxes = [torch.cat([b, g[None]]) for b, g in zip(boxes, batch["gt_box"], strict=True)]
+        cand_feats = torch.cat(
+            [torch.cat([f, g[None]]) for f, g in zip(feats, gt_feats, strict=True)]
+        )
+        logits = self.head.logits(self.head.embed(crop_feats), self.head.embed(cand_feats))
+        labels = label_matrix(
+            cand_boxes,
+            batch["gt_box"],
+            batch["group"],
+            cfg.iou_threshold,
+            cfg.cross_batch_negatives,
+        )
+        generator = torch.Generator().manual_seed(self.seed * 1_000_003 + step)
+        mask = select_terms(
+            logits.detach(), labels, cfg.num_negatives, cfg.positive_fraction, generator
+        )
+        target = labels[mask].float()
+        loss = F.binary_cross_entropy_with_logits(logits[mask], target)
+        return loss, {"positive_share": float(target.mean()), "terms": float(mask.sum())}
+
+    def training_step(self, batch: dict[str, Any] | None, batch_idx: int) -> Tensor | None:
+        if batch is None:  # every frame of the batch was unreadable (already warned)
+            return None
+        loss, stats = self.compute_loss(batch, self.global_step)
+        n = len(batch["gt_box"])
+        self.log("train/loss", loss, prog_bar=True, batch_size=n)
+        self.log("train/positive_share", stats["positive_share"], batch_size=n)
+        return loss
+
+    def _evaluate(self, batch: dict[str, Any] | None, prefix: str) -> None:
+        if batch is None:
+            return
+        boxes, feats, _, crop_feats = self._features(batch, None)
+        queries = self.head.embed(crop_feats)
+        props = self.head.embed(torch.cat(feats)).split([len(f) for f in feats])
+        top1, recall = [], []
+        for b, (q_emb, p_emb) in enumerate(zip(queries, props, strict=True)):
+            scores = torch.sigmoid(self.head.logits(q_emb[None], p_emb)[0])
+            hit, recalled, labels = retrieval_hits(
+                scores, boxes[b], batch["gt_box"][b], self.loss_config.iou_threshold
+            )
+            top1.append(hit)
+            recall.append(recalled)
+            self._eval_scores.append(scores.detach().float().cpu())
+            self._eval_labels.append(labels.cpu())
+        n = len(top1)
+        self.log(
+            f"{prefix}/top1_accuracy",
+            float(np.mean(top1)),
+            batch_size=n,
+            sync_dist=True,
+            prog_bar=True,
+        )
+        self.log(f"{prefix}/proposal_recall", float(np.mean(recall)), batch_size=n, sync_dist=True)
+
+    def _log_ap(self, prefix: str) -> None:
+        if not self._eval_scores:
+            return
+        scores = torch.cat(self._eval_scores)
+        labels = torch.cat(self._eval_labels)
+        self._eval_scores, self._eval_labels = [], []
+        if self.trainer.world_size > 1:  # pool every process's pairs
+            scores, labels = _gather_flat(self, scores), _gather_flat(self, labels.float()).bool()
+        ap = average_precision(scores, labels)
+        self.log(f"{prefix}/ap", 0.0 if np.isnan(ap) else ap, rank_zero_only=True)
+
+    def validation_step(self, batch: dict[str, Any] | None, batch_idx: int) -> None:
+        self._evaluate(batch, "val")
+
+    def on_validation_epoch_end(self) -> None:
+        self._log_ap("val")
+
+    def test_step(self, batch: dict[str, Any] | None, batch_idx: int) -> None:
+        self._evaluate(batch, "test")
+
+    def on_test_epoch_end(self) -> None:
+        self._log_ap("test")
+
+    # ------------------------------------------------------------------ optimisation
+    def configure_optimizers(self) -> dict[str, Any]:
+        o = self.optim
+        params = [p for p in self.head.parameters() if p.requires_grad]
+        if o.name == "sgd":
+            opt = torch.optim.SGD(params, lr=o.lr, momentum=o.momentum, weight_decay=o.weight_decay)
+        else:
+            opt = torch.optim.AdamW(params, lr=o.lr, weight_decay=o.weight_decay)
+        sched = torch.optim.lr_scheduler.LambdaLR(opt, o.factor)
+        return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
+
+    # ------------------------------------------------------------------ checkpoints
+    def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        """Leave the frozen detector's weights out; record their fingerprint."""
+        state = checkpoint["state_dict"]
+        for key in [k for k in state if k.startswith("detector.")]:
+            del state[key]
+        checkpoint["egoloc"] = {
+            "detector_fingerprint": self.detector.fingerprint,
+            "init_from": self.init_from,
+        }
+
+    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        """Refuse a checkpoint trained on another detector; put the detector's weights back."""
+        saved = checkpoint.get("egoloc", {}).get("detector_fingerprint")
+        if saved is not None and saved != self.detector.fingerprint:
+            raise InputError(
+                "checkpoint",
+                "egoloc.detector_fingerprint",
+                f"the configured detector weights' fingerprint {self.detector.fingerprint[:12]}",
+                saved[:12],
+            )
+        checkpoint["state_dict"].update(
+            {f"detector.{k}": v for k, v in self.detector.state_dict().items()}
+        )
+
+
+def _gather_flat(module: LightningModule, values: Tensor) -> Tensor:
+    """Concatenate a 1-D tensor of every process (lengths may differ)."""
+    n = int(values.numel())
+    sizes = module.all_gather(torch.tensor(n, device=module.device)).flatten().tolist()
+    padded = torch.zeros(max(sizes), dtype=values.dtype, device=module.device)
+    padded[:n] = values.to(module.device)
+    gathered = module.all_gather(padded).reshape(len(sizes), -1)
+    return torch.cat([row[:s] for row, s in zip(gathered, sizes, strict=True)]).cpu()
+
+
+def _read_model_file(path: Path) -> dict[str, Any]:
+    if not path.is_file():
+        raise InputError(path, None, "an existing model checkpoint (.ckpt or exported .pt)")
+    data, _ = read_checkpoint(path)
+    if "hyper_parameters" not in data or "state_dict" not in data:
+        raise InputError(path, None, "a Siamese model checkpoint (hyper_parameters and state_dict)")
+    return data
+
+
+def _head_state(path: Path, head: SiameseHead) -> dict[str, Tensor]:
+    """The head weights of a checkpoint, as float32, checked against ``head``'s shape."""
+    data = _read_model_file(path)
+    state = {
+        k[len("head.") :]: v.float() for k, v in data["state_dict"].items() if k.startswith("head.")
+    }
+    own = head.state_dict()
+    if state.keys() != own.keys() or any(state[k].shape != own[k].shape for k in own):
+        raise InputError(
+            path,
+            "state_dict",
+            f"head weights of the configured shape {head.config}",
+            data["hyper_parameters"].get("head"),
+        )
+    return state
+
+
+class RetrievalModel(nn.Module):
+    """A trained model for inference: detector, head and crop settings, in eval mode.
+
+    Args:
+        detector: the frozen detector.
+        head: the trained head.
+        crop: crop preprocessing of visual crops.
+    """
+
+    def __init__(self, detector: FrozenDetector, head: SiameseHead, crop: CropConfig) -> None:
+        super().__init__()
+        self.detector = detector
+        self.head = head.eval().requires_grad_(False)
+        self.crop = crop
+
+    def prepare_crop(self, image: np.ndarray, box_xyxy: np.ndarray) -> Tensor:
+        """A visual crop ``(3, s, s)`` from a frame ``(H, W, 3)`` uint8 and a box ``(4,)``."""
+        return prepare_crop(image, box_xyxy, self.crop.context, self.crop.size)
+
+    @torch.no_grad()
+    def embed_crops(self, crops: Tensor) -> Tensor:
+        """Query embeddings ``(Q, D)`` of crops ``(Q, 3, s, s)``."""
+        return self.head.embed(self.detector.crop_features(crops))
+
+    @torch.no_grad()
+    def score(self, query_emb: Tensor, prop_feats: Tensor) -> Tensor:
+        """Scores ``(Q, N)`` in ``[0, 1]`` of queries ``(Q, D)`` against one frame's proposal
+        features ``(N, C, S, S)`` (embedded once for all queries)."""
+        return torch.sigmoid(self.head.logits(query_emb, self.head.embed(prop_feats)))
+
+
+def load_retrieval_model(
+    checkpoint: str | os.PathLike[str] = DEFAULT_CHECKPOINT, device: str | torch.device = "cpu"
+) -> RetrievalModel:
+    """Build the :class:`RetrievalModel` of a Lightning or exported checkpoint.
+
+    Raises:
+        InputError: the file is missing or not a model checkpoint, its head does not match its
+            settings, or the detector weights differ from those it was trained on.
+    """
+    path = Path(checkpoint)
+    data = _read_model_file(path)
+    hp = data["hyper_parameters"]
+    detector_config = _as(DetectorConfig, hp.get("detector"))
+    head = SiameseHead(_as(HeadConfig, hp.get("head")))
+    _check_head_matches(detector_config, head.config)
+    head.load_state_dict(_head_state(path, head))
+    detector = FrozenDetector(detector_config)
+    saved = data.get("egoloc", {}).get("detector_fingerprint")
+    if saved is not None and saved != detector.fingerprint:
+        raise InputError(
+            path,
+            "egoloc.detector_fingerprint",
+            f"the fingerprint of the detector weights {detector_config.weights!r} "
+            f"({detector.fingerprint[:12]}): the head was trained on another detector",
+            saved[:12],
+        )
+    return RetrievalModel(detector, head, _as(CropConfig, hp.get("crop"))).to(device).eval()
+
+
+def export_checkpoint(
+    src: str | os.PathLike[str], dst: str | os.PathLike[str], detector_weights: str | None = None
+) -> Path:
+    """Write the slim, float16 form of a training checkpoint (settings + head), atomically.
+
+    Args:
+        src: a Lightning checkpoint of :class:`SiameseModule`.
+        dst: the output file.
+        detector_weights: replace the recorded detector ``weights`` setting (e.g. with
+            ``"asset:NAME"`` for a shipped model); the fingerprint must still match.
+    """
+    src = Path(src)
+    data = _read_model_file(src)
+    hp = {
+        k: v
+        for k, v in data["hyper_parameters"].items()
+        if k in ("detector", "head", "crop", "loss", "optim", "seed")
+    }
+    if detector_weights is not None:
+        hp["detector"] = {**hp["detector"], "weights": detector_weights}
+    state = {
+        k: v.half() if v.is_floating_point() else v
+        for k, v in data["state_dict"].items()
+        if k.startswith("head.")
+    }
+    out = Path(dst)
+    with atomic_path(out) as tmp:
+        torch.save(
+            {
+                "format": EXPORT_FORMAT,
+                "hyper_parameters": hp,
+                "state_dict": state,
+                "egoloc": data.get("egoloc", {}),
+            },
+            tmp,
+        )
+    load_retrieval_model(out)  # the export must load, with the detector it names
+    return out
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """``egoloc export-model``: slim a training checkpoint for inference or shipping."""
+    parser.add_argument("checkpoint", help="Lightning checkpoint of the Siamese head (.ckpt)")
+    parser.add_argument("out", help="output file (.pt)")
+    parser.add_argument(
+        "--detector-weights",
+        default=None,
+        help='replace the detector weights setting, e.g. "asset:detector_synthetic.pt"',
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    out = export_checkpoint(args.checkpoint, args.out, args.detector_weights)
+    print(f"wrote {out} ({out.stat().st_size / 1e6:.2f} MB)")
+    return 0

@@ -1,0 +1,87 @@
+"""The feature cache: cached and uncached training give the same loss; disk reuse; fp16 size."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from egoloc.data.vq2d import VQ2DDataModule, collate
+from egoloc.models.cache import CachedSamples, FeatureCache
+from egoloc.models.module import CropConfig, LossConfig, SiameseModule
+
+PICK = [(0, 0), (5, 1), (9, 2), (13, 3)]  # (sample, crop variant): both videos, all queries
+
+
+def make(tiny_world, tiny_configs, **data_kw):
+    torch.manual_seed(0)
+    model = SiameseModule(
+        detector=tiny_configs[0],
+        head=tiny_configs[1],
+        crop=CropConfig(4, 32),
+        loss=LossConfig(proposals_per_sample=8, num_negatives=6),
+    )
+    dm = VQ2DDataModule(train=[str(tiny_world)], batch_size=4, crop_variants=4, **data_kw)
+    dm.setup("fit")
+    return model, dm
+
+
+def batches(model, dm):
+    dm.attach(4, 32)
+    plain = dm.datasets["train"]
+    dm.attach(4, 32, model.detector, model.loss_config.proposals_per_sample)
+    cached = dm.datasets["train"]
+    assert isinstance(cached, CachedSamples) and len(cached) == len(plain)
+    return (
+        collate([plain.get(i, v) for i, v in PICK]),
+        collate([cached.get(i, v) for i, v in PICK]),
+    )
+
+
+def test_cached_and_uncached_losses_match(tiny_world, tiny_configs):
+    model, dm = make(tiny_world, tiny_configs, cache_dtype="float32")
+    plain, cached = batches(model, dm)
+    assert "image" in plain and "prop_feats" in cached
+    for step in (0, 7):
+        a, _ = model.compute_loss(plain, step)
+        b, _ = model.compute_loss(cached, step)
+        torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
+    # the gradients agree too
+    model.zero_grad()
+    model.compute_loss(plain, 1)[0].backward()
+    g1 = [p.grad.clone() for p in model.head.parameters()]
+    model.zero_grad()
+    model.compute_loss(cached, 1)[0].backward()
+    for x, y in zip(g1, [p.grad for p in model.head.parameters()], strict=True):
+        torch.testing.assert_close(x, y, atol=1e-4, rtol=1e-3)
+
+
+def test_float16_cache_is_close_and_half_the_size(tiny_world, tiny_configs):
+    model, dm = make(tiny_world, tiny_configs, cache_dtype="float16")
+    plain, cached = batches(model, dm)
+    a, _ = model.compute_loss(plain, 0)
+    b, _ = model.compute_loss(cached, 0)
+    a, b = float(a.detach()), float(b.detach())
+    assert abs(a - b) < 2e-2 * max(1.0, abs(a))
+    half = dm.datasets["train"].cache.nbytes()
+    _, dm32 = make(tiny_world, tiny_configs, cache_dtype="float32")
+    batches(model, dm32)
+    full = dm32.datasets["train"].cache.nbytes()
+    assert 0.45 * full < half < 0.6 * full  # boxes stay float32
+
+
+def test_disk_cache_is_reused(tiny_world, tiny_configs, tmp_path, monkeypatch):
+    model, dm = make(tiny_world, tiny_configs, cache="disk", cache_dir=str(tmp_path))
+    _, first = batches(model, dm)
+    files = sorted(tmp_path.rglob("*.pt"))
+    assert files
+    calls = []
+    monkeypatch.setattr(type(model.detector), "forward", lambda *a, **k: calls.append(1))
+    dm.attach(4, 32, model.detector, model.loss_config.proposals_per_sample)
+    again = collate([dm.datasets["train"].get(i, v) for i, v in PICK])
+    assert not calls and sorted(tmp_path.rglob("*.pt")) == files
+    torch.testing.assert_close(again["prop_feats"], first["prop_feats"])
+
+
+def test_unknown_dtype_is_refused():
+    with pytest.raises(ValueError, match="dtype"):
+        FeatureCache("x", dtype="int8")

@@ -1,0 +1,171 @@
+"""SiameseModule through train.py's LightningCLI on the tiny world: fit (fast_dev_run), resume,
+validate, export, load for retrieval, fine-tune; and the errors of mismatched files."""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+from pathlib import Path
+
+import pytest
+import torch
+import yaml
+
+from egoloc.errors import InputError
+from egoloc.models.detector import ProposalNet, save_detector_checkpoint
+from egoloc.models.module import (
+    OptimConfig,
+    RetrievalModel,
+    SiameseModule,
+    export_checkpoint,
+    load_retrieval_model,
+)
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def train_main():
+    spec = importlib.util.spec_from_file_location("egoloc_train", REPO / "train.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.main
+
+
+def write_config(tmp_path: Path, world: Path, detector_cfg, head_cfg, **trainer) -> Path:
+    config = {
+        "seed_everything": 0,
+        "trainer": {
+            "accelerator": "cpu",
+            "devices": 1,
+            "default_root_dir": str(tmp_path),
+            "enable_model_summary": False,
+            "log_every_n_steps": 1,
+            "logger": {
+                "class_path": "lightning.pytorch.loggers.CSVLogger",
+                "init_args": {"save_dir": str(tmp_path / "logs")},
+            },
+            **trainer,
+        },
+        "model": {
+            "detector": dataclasses.asdict(detector_cfg),
+            "head": dataclasses.asdict(head_cfg),
+            "crop": {"context": 4, "size": 32},
+            "loss": {"proposals_per_sample": 8, "num_negatives": 6},
+            "optim": {"lr": 0.01, "warmup_steps": 2, "milestones": [3]},
+        },
+        "data": {
+            "train": [str(world)],
+            "val": [str(world)],
+            "test": [str(world)],
+            "batch_size": 4,
+            "crop_variants": 2,
+        },
+    }
+    path = tmp_path / "config.yaml"
+    path.write_text(yaml.safe_dump(config))
+    return path
+
+
+def test_fit_fast_dev_run(tiny_world, tiny_configs, tmp_path):
+    cfg = write_config(tmp_path, tiny_world, *tiny_configs)
+    train_main()(
+        ["fit", "--config", str(cfg), "--trainer.fast_dev_run", "1", "--data.cache", "none"]
+    )
+
+
+@pytest.mark.slow
+def test_fit_resume_validate_export_load_finetune(tiny_world, tiny_configs, tmp_path):
+    main = train_main()
+    ckpts = tmp_path / "ckpt"
+    cfg = write_config(
+        tmp_path,
+        tiny_world,
+        *tiny_configs,
+        max_steps=2,
+        val_check_interval=2,
+        limit_val_batches=1,
+        num_sanity_val_steps=0,
+        enable_progress_bar=False,
+        callbacks=[
+            {
+                "class_path": "lightning.pytorch.callbacks.ModelCheckpoint",
+                "init_args": {"dirpath": str(ckpts), "save_last": True},
+            }
+        ],
+    )
+    main(["fit", "--config", str(cfg)])
+    first = torch.load(ckpts / "last.ckpt", weights_only=True)
+    assert first["global_step"] == 2
+    assert not any(k.startswith("detector.") for k in first["state_dict"])
+    assert any(k.startswith("head.") for k in first["state_dict"])
+    main(
+        [
+            "fit",
+            "--config",
+            str(cfg),
+            "--trainer.max_steps",
+            "3",
+            "--ckpt_path",
+            str(ckpts / "last.ckpt"),
+        ]
+    )
+    resumed = torch.load(ckpts / "last.ckpt", weights_only=True)
+    assert resumed["global_step"] == 3
+    main(["validate", "--config", str(cfg), "--ckpt_path", str(ckpts / "last.ckpt")])
+    metrics = (tmp_path / "logs").rglob("metrics.csv")
+    text = "".join(p.read_text() for p in metrics)
+    for name in ("train/loss", "val/top1_accuracy", "val/proposal_recall", "val/ap"):
+        assert name in text
+
+    model = load_retrieval_model(ckpts / "last.ckpt")
+    assert isinstance(model, RetrievalModel) and not model.head.training
+    head = {k[5:]: v for k, v in resumed["state_dict"].items() if k.startswith("head.")}
+    torch.testing.assert_close(model.head.state_dict(), head)
+    crops = torch.rand(2, 3, 32, 32)
+    props = torch.randn(7, 16, 5, 5)
+    scores = model.score(model.embed_crops(crops), props)
+    assert scores.shape == (2, 7) and torch.all((scores >= 0) & (scores <= 1))
+
+    slim = export_checkpoint(ckpts / "last.ckpt", tmp_path / "model.pt")
+    assert slim.stat().st_size < (ckpts / "last.ckpt").stat().st_size
+    exported = load_retrieval_model(slim)
+    torch.testing.assert_close(
+        exported.head.state_dict(), {k: v.half().float() for k, v in head.items()}
+    )
+    tuned = SiameseModule(*tiny_configs, init_from=str(slim))
+    torch.testing.assert_close(tuned.head.state_dict(), exported.head.state_dict())
+
+
+def test_optim_schedule():
+    o = OptimConfig(lr=0.02, warmup_steps=4, milestones=(10, 20), gamma=0.1)
+    assert [o.factor(s) for s in (0, 3, 9)] == [0.25, 1.0, 1.0]
+    assert o.factor(10) == pytest.approx(0.1) and o.factor(25) == pytest.approx(0.01)
+
+
+def test_bad_checkpoints_are_refused(tiny_configs, tmp_path):
+    det, head = tiny_configs
+    with pytest.raises(InputError, match="existing model checkpoint"):
+        load_retrieval_model(tmp_path / "missing.ckpt")
+    torch.save({"state_dict": {}}, tmp_path / "other.pt")
+    with pytest.raises(InputError, match="hyper_parameters"):
+        load_retrieval_model(tmp_path / "other.pt")
+    # a head trained on one detector, loaded with another detector's weights
+    weights = save_detector_checkpoint(tmp_path / "det.pt", ProposalNet(det))
+    det_file = dataclasses.replace(det, weights=str(weights))
+    model = SiameseModule(det_file, head)
+    ckpt = {
+        "hyper_parameters": dict(model.hparams),
+        "state_dict": {f"head.{k}": v for k, v in model.head.state_dict().items()},
+        "egoloc": {"detector_fingerprint": "0" * 64},
+    }
+    torch.save(ckpt, tmp_path / "mismatch.pt")
+    with pytest.raises(InputError, match="another detector"):
+        load_retrieval_model(tmp_path / "mismatch.pt")
+    # a head of another shape than its settings say
+    ckpt["egoloc"]["detector_fingerprint"] = model.detector.fingerprint
+    ckpt["hyper_parameters"]["head"] = {**ckpt["hyper_parameters"]["head"], "hidden": 64}
+    torch.save(ckpt, tmp_path / "shape.pt")
+    with pytest.raises(InputError, match="head weights"):
+        load_retrieval_model(tmp_path / "shape.pt")
+    with pytest.raises(InputError, match="in_channels"):
+        SiameseModule(det, dataclasses.replace(head, in_channels=8, channels=8, groups=4))
