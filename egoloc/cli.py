@@ -23,6 +23,8 @@ from egoloc.errors import EgolocError
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "evaluate": ("egoloc.evaluation", "score VQ3D predictions with the official metric"),
     "synth": ("egoloc.data.synthetic.cli", "generate a synthetic world as an Ego4D-format dataset"),
+    "train-detector": ("egoloc.models.detector_train", "train the synthetic world detector"),
+    "export-model": ("egoloc.models.module", "slim a Siamese checkpoint for inference or shipping"),
 }
 
 
