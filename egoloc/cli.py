@@ -25,6 +25,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "synth": ("egoloc.data.synthetic.cli", "generate a synthetic world as an Ego4D-format dataset"),
     "train-detector": ("egoloc.models.detector_train", "train the synthetic world detector"),
     "export-model": ("egoloc.models.module", "slim a Siamese checkpoint for inference or shipping"),
+    "retrieve": ("egoloc.retrieval.retrieve", "VQ2D retrieval: score clips, pick response frames"),
 }
 
 

@@ -9,6 +9,7 @@ every box also goes through the rescaling.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from pathlib import Path
 
@@ -18,13 +19,16 @@ import pytest
 import torch
 from torch import nn
 
-from egoloc.data.ego4d import FrameBox, QueryKey, VQ2DQuery
+from egoloc.data.ego4d import ClipInfo, FrameBox, QueryKey, VQ2DQuery, write_vq2d
 from egoloc.data.frames import FrameSource
+from egoloc.data.manifest import Manifest
 from egoloc.errors import InputError
 from egoloc.models.detector import DetectorConfig, DetectorOutput, FrozenDetector
 from egoloc.models.module import CropConfig, RetrievalModel
 from egoloc.models.siamese import HeadConfig, SiameseHead
 from egoloc.retrieval.peaks import PeakConfig
+from egoloc.retrieval.result import VQ2DResult
+from egoloc.retrieval.retrieve import retrieve_dataset
 from egoloc.retrieval.scoring import CACHE_NAME, ScoringConfig, score_clip
 
 W, H = 64, 48  # frame files; the annotations' original frames are twice as large
@@ -306,3 +310,39 @@ def test_real_detector_and_head(source: FrameSource) -> None:
         assert len(b) > 0
         assert np.all(b[:, :2] >= -1e-3) and np.all(b[:, 2] <= 2 * W + 1e-3)
         assert np.all(b[:, 3] <= 2 * H + 1e-3) and np.all(b[:, 2:] > b[:, :2])
+
+
+# ----------------------------------------------------------------------------- dataset runner
+
+
+def write_dataset(root: Path, source: FrameSource, queries: list[VQ2DQuery]) -> Manifest:
+    write_vq2d(root / "vq2d.json", queries, {"clip-1": ClipInfo("clip-1", "video-1")}, "val")
+    manifest = Manifest(root=root, vq2d=root / "vq2d.json", frames=source)
+    manifest.write()
+    return Manifest.load(root)
+
+
+def test_retrieve_dataset(source: FrameSource, tmp_path: Path) -> None:
+    red = dataclasses.replace(RED_Q, response_track=(RED_Q.visual_crop,))  # any track will do
+    manifest = write_dataset(tmp_path / "data", source, [red, GREEN_Q])
+    work, plots = tmp_path / "work", tmp_path / "plots"
+    result = retrieve_dataset(manifest, FakeModel(), work, PeakConfig(), QUIET, plots_dir=plots)
+    assert [q.query_id for q in result.queries] == ["clip-1/0/1", "clip-1/0/2"]
+    assert [[s.frame for s in q.selected] for q in result.queries] == [[13], [23]]
+    assert result.settings["peaks"]["strategy"] == "last_peak"
+    assert sorted(p.name for p in plots.iterdir()) == ["clip-1_0_1.png", "clip-1_0_2.png"]
+    again = FakeModel()
+    top = retrieve_dataset(manifest, again, work, PeakConfig(strategy="top_peak"), QUIET)
+    assert again.detector.seen == []  # the cached scores serve another strategy
+    assert [q.strategy for q in top.queries] == ["top_peak", "top_peak"]
+    back = VQ2DResult.load(result.save(tmp_path / "vq2d_result.json"))
+    assert [q.selected[0].frame for q in back.queries] == [13, 23]
+
+
+def test_retrieve_dataset_refusals(source: FrameSource, tmp_path: Path) -> None:
+    manifest = write_dataset(tmp_path / "data", source, [RED_Q, GREEN_Q])
+    oracle = PeakConfig(strategy="gt_track")
+    with pytest.raises(InputError, match="a response track"):
+        retrieve_dataset(manifest, FakeModel(), tmp_path / "w", oracle, QUIET)
+    with pytest.raises(InputError, match="clips with valid queries"):
+        retrieve_dataset(manifest, FakeModel(), tmp_path / "w", clips=["clip-9"])

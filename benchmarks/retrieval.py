@@ -1,0 +1,219 @@
+"""Benchmark of VQ2D retrieval on the synthetic world (a benchmark, not a test).
+
+On a synthetic world made from ``--seed``, with the shipped retrieval model (or
+``--checkpoint``), it reports:
+
+- ``selected_precision``: per selection strategy, the fraction of selected response frames whose
+  box holds the query's object (IoU >= 0.5 with the object's true box in that frame), over every
+  query; also how many frames and queries each strategy selected;
+- speed, measured in one run on one machine over the frames of one clip with four queries:
+  ``floor_s_per_frame`` (the bare detector forward on frames already in memory, the floor),
+  ``one_query_s_per_frame`` (:func:`score_clip` with the query of the largest query frame, so
+  both runs search the same frames) and ``four_queries_s_per_frame`` (the four queries in one
+  pass); each the best of ``--repeats`` interleaved runs.
+
+Usage::
+
+    python benchmarks/retrieval.py --seed 11 --json retrieval.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torchvision.ops import box_iou
+from tqdm.auto import tqdm
+
+from egoloc.cli import setup_logging
+from egoloc.data.ego4d import VQ2DQuery, load_vq2d
+from egoloc.data.synthetic.cli import parse_size
+from egoloc.data.synthetic.export import WorldSettings, generate_world
+from egoloc.data.synthetic.truth import load_clip_truth, query_object
+from egoloc.data.vq2d import image_to_tensor
+from egoloc.models.module import DEFAULT_CHECKPOINT, RetrievalModel, load_retrieval_model
+from egoloc.retrieval.peaks import STRATEGIES, PeakConfig
+from egoloc.retrieval.scoring import ScoringConfig, model_identity, score_clip
+from egoloc.utils.io import write_json
+
+log = logging.getLogger("egoloc.benchmarks.retrieval")
+IOU = 0.5
+
+
+def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
+    d = WorldSettings()
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--seed", type=int, required=True, help="seed of the synthetic world")
+    p.add_argument("--json", type=Path, required=True, help="where to write the figures")
+    p.add_argument("--checkpoint", default=str(DEFAULT_CHECKPOINT), help="retrieval model")
+    p.add_argument("--work", type=Path, help="folder for the world (default: a temporary one)")
+    p.add_argument("--scenes", type=int, default=2)
+    p.add_argument("--clips-per-scene", type=int, default=1)
+    p.add_argument("--frames", type=int, default=150, help="frames per clip")
+    p.add_argument("--queries-per-clip", type=int, default=4, help="at least 4 for the speed run")
+    p.add_argument("--difficulty", default=d.difficulty)
+    p.add_argument("--size", default=f"{d.width}x{d.height}", help="frame size WxH")
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    p.add_argument("--batch-size", type=int, default=4)
+    p.add_argument("--num-workers", type=int, default=0, help="frame-reading processes")
+    p.add_argument("--repeats", type=int, default=2, help="speed runs; the best is kept")
+    return p.parse_args(argv)
+
+
+def selection_figures(
+    manifest: Any, queries: list[VQ2DQuery], model: RetrievalModel, scoring: ScoringConfig
+) -> dict[str, Any]:
+    """Score every clip once; per strategy, count selected frames that hold the object."""
+    model_id = model_identity(model)
+    hits = dict.fromkeys(STRATEGIES, 0)
+    selected = dict.fromkeys(STRATEGIES, 0)
+    answered = dict.fromkeys(STRATEGIES, 0)
+    clips = sorted({q.key.clip_uid for q in queries})
+    for clip in tqdm(clips, desc="retrieval benchmark", unit="clip"):
+        clip_queries = [q for q in queries if q.key.clip_uid == clip]
+        truth = load_clip_truth(manifest, clip)
+        responses = score_clip(
+            model, manifest.frames, clip, clip_queries, scoring, model_id=model_id
+        )
+        for q, r in zip(clip_queries, responses, strict=True):
+            column = query_object(manifest, q.key) - 1
+            track = np.array([b.frame_number for b in q.response_track], dtype=np.int64)
+            for strategy in STRATEGIES:
+                picked = r.select(PeakConfig(strategy=strategy), true_frames=track).selected
+                selected[strategy] += len(picked)
+                answered[strategy] += bool(picked)
+                for s in picked:
+                    true = truth.all_boxes[s.frame, column]
+                    if np.all(np.isfinite(true)):
+                        iou = box_iou(torch.tensor([s.box]), torch.tensor(true[None]).float())
+                        hits[strategy] += bool(iou.item() >= IOU)
+    return {
+        "selected_precision": {
+            s: (hits[s] / selected[s] if selected[s] else None) for s in STRATEGIES
+        },
+        "selected_frames": selected,
+        "queries_with_selection": answered,
+        "queries": len(queries),
+    }
+
+
+def _timed(fn: Callable[[], Any], device: torch.device) -> float:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+    t = time.perf_counter()
+    fn()
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+    return time.perf_counter() - t
+
+
+def speed_figures(
+    manifest: Any,
+    queries: list[VQ2DQuery],
+    model: RetrievalModel,
+    scoring: ScoringConfig,
+    repeats: int,
+) -> dict[str, Any]:
+    """Per-frame cost of the bare detector, of one query and of four queries of one clip."""
+    by_clip: dict[str, list[VQ2DQuery]] = {}
+    for q in queries:
+        by_clip.setdefault(q.key.clip_uid, []).append(q)
+    clip, clip_queries = max(by_clip.items(), key=lambda kv: len(kv[1]))
+    if len(clip_queries) < 4:
+        raise SystemExit(
+            f"no clip has 4 queries (most: {len(clip_queries)}); raise --queries-per-clip"
+        )
+    four = sorted(clip_queries, key=lambda q: q.query_frame)[-4:]
+    one = four[-1:]  # the largest query frame: the same frames as the four together
+    last = four[-1].query_frame
+    frames = [f for f in manifest.frames.frame_numbers(clip) if f < last]
+    device = next(model.parameters()).device
+    images = [image_to_tensor(manifest.frames.read(clip, f)).to(device) for f in frames]
+    batches = [
+        images[i : i + scoring.batch_size] for i in range(0, len(images), scoring.batch_size)
+    ]
+
+    def floor() -> None:
+        for b in batches:
+            model.detector(b)
+
+    runs = {
+        "floor": floor,
+        "one": lambda: score_clip(model, manifest.frames, clip, one, scoring),
+        "four": lambda: score_clip(model, manifest.frames, clip, four, scoring),
+    }
+    model.detector(batches[0])  # warm-up
+    best = {name: float("inf") for name in runs}
+    for _ in range(repeats):
+        for name, fn in runs.items():
+            best[name] = min(best[name], _timed(fn, device))
+    n = len(frames)
+    return {
+        "floor_s_per_frame": best["floor"] / n,
+        "one_query_s_per_frame": best["one"] / n,
+        "four_queries_s_per_frame": best["four"] / n,
+        "one_query_over_floor": best["one"] / best["floor"],
+        "four_queries_over_one": best["four"] / best["one"],
+        "speed_clip": clip,
+        "speed_frames": n,
+    }
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = parse_args(argv)
+    setup_logging()
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(args.seed)
+    start = time.perf_counter()
+    width, height = parse_size(args.size)
+    settings = WorldSettings(
+        scenes=args.scenes,
+        clips_per_scene=args.clips_per_scene,
+        frames=args.frames,
+        queries_per_clip=args.queries_per_clip,
+        difficulty=args.difficulty,
+        width=width,
+        height=height,
+        renderings_per_scan=0,
+    )
+    with tempfile.TemporaryDirectory(prefix="egoloc-retrieval-bench-") as tmp:
+        work = args.work or Path(tmp)
+        manifest = generate_world(work / f"world-seed{args.seed}", args.seed, settings)
+        queries = load_vq2d(manifest.vq2d).queries
+        model = load_retrieval_model(args.checkpoint, device=args.device)
+        scoring = ScoringConfig(
+            batch_size=args.batch_size, num_workers=args.num_workers, progress=False
+        )
+        figures = selection_figures(manifest, queries, model, scoring)
+        figures |= speed_figures(manifest, queries, model, scoring, args.repeats)
+    out = {
+        "benchmark": "retrieval",
+        "seed": args.seed,
+        "checkpoint": str(args.checkpoint),
+        "device": str(args.device)
+        + (f" ({torch.cuda.get_device_name()})" if args.device.startswith("cuda") else ""),
+        "torch_threads": args.threads,
+        "world": dataclasses.asdict(settings) | {"scene": None, "queries": None},
+        "scoring": {"batch_size": args.batch_size, "num_workers": args.num_workers},
+        "peaks": dataclasses.asdict(PeakConfig()),
+        **figures,
+        "elapsed_s": time.perf_counter() - start,
+    }
+    write_json(args.json, out)
+    print(json.dumps(out, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
