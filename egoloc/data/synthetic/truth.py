@@ -36,6 +36,7 @@ from egoloc.data.ego4d import QueryKey
 from egoloc.data.manifest import MANIFEST_NAME, Manifest
 from egoloc.errors import InputError
 from egoloc.geometry.camera import Camera
+from egoloc.geometry.pose import Sim3, estimate_sim3
 from egoloc.utils.io import read_json
 
 TRUTH_FORMAT = "egoloc-synthetic-truth"
@@ -229,3 +230,36 @@ def query_object(manifest_or_dir: Manifest | str | os.PathLike[str], key: QueryK
         if (q["clip_uid"], int(q["annotation_index"]), str(q["qset_id"])) == tuple(key):
             return int(q["object_id"])
     raise InputError(truth_folder(manifest_or_dir) / "world.json", "queries", f"the query {key}")
+
+
+def centre_errors(
+    T_est: np.ndarray, T_true: np.ndarray, room_size: np.ndarray
+) -> tuple[np.ndarray, Sim3]:
+    """How well estimated camera centres match the truth, up to a similarity.
+
+    The Sim3 from the estimated to the true centres is fitted by least squares over every
+    posed frame; errors are then relative to the room's size, its longest side.
+
+    Args:
+        T_est: estimated poses in any frame and scale, NaN for unposed frames, shape
+            ``(F, 4, 4)``.
+        T_true: true ``T_world_cam``, shape ``(F, 4, 4)``.
+        room_size: ``(L, W, H)``.
+
+    Returns:
+        ``(errors (F,), sim3)``: centre error over the longest room side per frame (NaN where
+        unposed) and the fitted transform.
+
+    Raises:
+        ValueError: with fewer than three posed frames.
+    """
+    est, true = np.asarray(T_est)[:, :3, 3], np.asarray(T_true)[:, :3, 3]
+    posed = np.all(np.isfinite(est), axis=1)
+    if posed.sum() < 3:
+        raise ValueError(f"centre_errors: {int(posed.sum())} posed frames, a Sim3 needs 3")
+    sim3 = estimate_sim3(est[posed], true[posed])
+    errors = np.full(len(est), np.nan)
+    errors[posed] = np.linalg.norm(sim3.apply(est[posed]) - true[posed], axis=1) / float(
+        np.max(room_size[:2])
+    )
+    return errors, sim3
