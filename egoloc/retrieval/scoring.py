@@ -82,7 +82,7 @@ def model_identity(model: RetrievalModel) -> str:
     digest = hashlib.sha256()
     for name, tensor in sorted(model.state_dict().items()):
         digest.update(name.encode())
-        digest.update(tensor.detach().cpu().contiguous().numpy().tobytes())
+        digest.update(tensor.detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy())
     return settings_hash(digest.hexdigest(), model.detector.config, model.crop)
 
 
@@ -308,7 +308,7 @@ def _score_batch(
         boxes: ``(Q, N, 4)`` top-1 boxes, filled likewise.
     """
     device = q_emb.device
-    out = model.detector([im.to(device, non_blocking=True) for _, im in batch])
+    out = model.detector([im.to(q_emb, non_blocking=True) for _, im in batch])
     counts = [len(b) for b in out.boxes]
     if sum(counts):
         per_frame = model.score(q_emb, torch.cat(out.features)).float().split(counts, 1)
