@@ -23,9 +23,11 @@ from egoloc.errors import EgolocError
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "evaluate": ("egoloc.evaluation", "score VQ3D predictions with the official metric"),
     "synth": ("egoloc.data.synthetic.cli", "generate a synthetic world as an Ego4D-format dataset"),
+    "show-world": ("egoloc.data.synthetic.preview", "draw a synthetic clip: map, frames, boxes"),
     "train-detector": ("egoloc.models.detector_train", "train the synthetic world detector"),
     "export-model": ("egoloc.models.module", "slim a Siamese checkpoint for inference or shipping"),
     "retrieve": ("egoloc.retrieval.retrieve", "VQ2D retrieval: score clips, pick response frames"),
+    "locate": ("egoloc.locate", "where did I last see this object? (your video + a photo)"),
 }
 
 

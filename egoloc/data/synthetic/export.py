@@ -1,7 +1,7 @@
 """Write a synthetic world as an Ego4D VQ2D/VQ3D dataset with its ground truth.
 
-Layout of a generated dataset folder (every file written atomically, ``manifest.json`` last;
-the whole folder is built beside ``out_dir`` and renamed into place)::
+Layout of a generated dataset folder (built in a hidden folder beside ``out_dir``, manifest
+last, then renamed into place, so a dataset folder is either complete or absent)::
 
     manifest.json                         egoloc.data.manifest.Manifest (extra: generator settings)
     vq2d.json                             VQ2D annotations (val format, every key of the real file)
@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import io
 import logging
 import os
 import shutil
@@ -57,7 +58,7 @@ from egoloc.data.synthetic.truth import TRUTH_FORMAT
 from egoloc.errors import InputError
 from egoloc.geometry.camera import Camera
 from egoloc.geometry.pose import look_at, scan_to_annotation
-from egoloc.utils.io import atomic_path, atomic_write, settings_hash, write_json
+from egoloc.utils.io import settings_hash, write_json
 
 logger = logging.getLogger("egoloc.synthetic")
 
@@ -179,6 +180,11 @@ def _uid(rng: np.random.Generator) -> str:
     return str(uuid.UUID(bytes=rng.bytes(16), version=4))
 
 
+def world_scene(seed: int, index: int, settings: WorldSettings) -> Scene:
+    """Scene ``index`` of the world of ``seed`` (as :func:`generate_world` makes it)."""
+    return make_scene(_rng(seed, _SCENE, index), settings.scene)
+
+
 def clip_camera(settings: WorldSettings) -> Camera:
     """The clip camera: RADIAL_FISHEYE, focal half the width, centred principal point, the
     difficulty's distortion."""
@@ -188,18 +194,18 @@ def clip_camera(settings: WorldSettings) -> Camera:
 
 
 class NpzWriter:
-    """An ``.npz`` written one array at a time (``np.load`` reads it), deflated, with fixed
-    zip timestamps so the bytes depend on the arrays only."""
+    """An ``.npz`` written one array at a time (``np.load`` reads it), deflated (fast level),
+    with fixed zip timestamps so the bytes depend on the arrays only."""
 
     def __init__(self, path: Path) -> None:
-        self._zip = zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=6)
+        self._zip = zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED)
 
     def add(self, name: str, array: np.ndarray) -> None:
         """Store ``array`` under ``name``."""
+        buf = io.BytesIO()
+        np.lib.format.write_array(buf, np.ascontiguousarray(array), allow_pickle=False)
         info = zipfile.ZipInfo(name + ".npy", date_time=(1980, 1, 1, 0, 0, 0))
-        info.compress_type = zipfile.ZIP_DEFLATED
-        with self._zip.open(info, "w", force_zip64=True) as f:
-            np.lib.format.write_array(f, np.ascontiguousarray(array), allow_pickle=False)
+        self._zip.writestr(info, buf.getvalue(), zipfile.ZIP_DEFLATED, compresslevel=1)
 
     def close(self) -> None:
         """Finish the file."""
@@ -212,8 +218,8 @@ def _write_jpeg(path: Path, rgb: np.ndarray, quality: int) -> None:
     )
     if not ok:
         raise RuntimeError(f"JPEG encoding failed for {path}")
-    with atomic_write(path, "wb") as f:
-        f.write(buf.tobytes())
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(buf.tobytes())  # inside the build folder: atomic by its rename
 
 
 def sensor_states(
@@ -483,10 +489,6 @@ def _object_json(o: Any) -> dict[str, Any]:
     }
 
 
-def _settings_json(settings: WorldSettings) -> dict[str, Any]:
-    return dataclasses.asdict(settings)
-
-
 def world_hash(seed: int, settings: WorldSettings) -> str:
     """Fingerprint of what :func:`generate_world` would make (seed, settings, generator)."""
     return settings_hash(GENERATOR, 1, int(seed), settings)
@@ -553,7 +555,7 @@ def _generate(root: Path, seed: int, s: WorldSettings, key: str) -> None:
     total = s.scenes * (s.clips_per_scene * s.frames + s.renderings_per_scan)
     bar = tqdm(total=total, desc="synth", unit="frame", leave=False)
     for si in range(s.scenes):
-        scene = make_scene(_rng(seed, _SCENE, si), s.scene)
+        scene = world_scene(seed, si, s)
         scan_uid = f"synth_{scene.name}_{si}"
         video_uid = _uid(_rng(seed, _VIDEO, si))
         world.add_video(video_uid, scan_uid)
@@ -597,36 +599,28 @@ def _generate(root: Path, seed: int, s: WorldSettings, key: str) -> None:
             gt_dir = root / "ground_truth" / clip_uid
             gt_dir.mkdir(parents=True, exist_ok=True)
             id_dtype = np.uint8 if n_obj < 256 else np.uint16
-            with (
-                atomic_path(gt_dir / "depth.npz") as dpath,
-                atomic_path(gt_dir / "ids.npz") as ipath,
-            ):
-                depth_npz, ids_npz = NpzWriter(dpath), NpzWriter(ipath)
-                for fi in range(s.frames):
-                    res = renderer.render(poses[fi])
-                    image = apply_sensor(res.image, states[fi], _rng(seed, _NOISE, si, ci, fi))
-                    _write_jpeg(
-                        root / "clips" / FRAME_PATTERN.format(clip_uid=clip_uid, frame_number=fi),
-                        image,
-                        s.jpeg_quality,
-                    )
-                    depth_npz.add(f"{fi:06d}", res.depth.astype(np.float16))
-                    ids_npz.add(f"{fi:06d}", res.ids.astype(id_dtype))
-                    boxes[fi], visible[fi], unoccluded[fi] = res.boxes, res.visible, res.unoccluded
-                    bar.update(1)
-                depth_npz.close()
-                ids_npz.close()
+            depth_npz, ids_npz = NpzWriter(gt_dir / "depth.npz"), NpzWriter(gt_dir / "ids.npz")
+            for fi in range(s.frames):
+                res = renderer.render(poses[fi])
+                image = apply_sensor(res.image, states[fi], _rng(seed, _NOISE, si, ci, fi))
+                name = FRAME_PATTERN.format(clip_uid=clip_uid, frame_number=fi)
+                _write_jpeg(root / "clips" / name, image, s.jpeg_quality)
+                depth_npz.add(f"{fi:06d}", res.depth.astype(np.float16))
+                ids_npz.add(f"{fi:06d}", res.ids.astype(id_dtype))
+                boxes[fi], visible[fi], unoccluded[fi] = res.boxes, res.visible, res.unoccluded
+                bar.update(1)
+            depth_npz.close()
+            ids_npz.close()
             fractions = visible / np.maximum(unoccluded, 1)
-            with atomic_path(gt_dir / "frames.npz") as fpath:
-                npz = NpzWriter(fpath)
-                npz.add("T_world_cam", poses)
-                npz.add("boxes", boxes)
-                npz.add("visible_fraction", fractions.astype(np.float32))
-                npz.add("visible_pixels", visible)
-                npz.add("unoccluded_pixels", unoccluded)
-                npz.add("exposure_gain", np.array([st.gain for st in states], np.float32))
-                npz.add("blur", np.array([st.blur for st in states], np.float32))
-                npz.close()
+            npz = NpzWriter(gt_dir / "frames.npz")
+            npz.add("T_world_cam", poses)
+            npz.add("boxes", boxes)
+            npz.add("visible_fraction", fractions.astype(np.float32))
+            npz.add("visible_pixels", visible)
+            npz.add("unoccluded_pixels", unoccluded)
+            npz.add("exposure_gain", np.array([st.gain for st in states], np.float32))
+            npz.add("blur", np.array([st.blur for st in states], np.float32))
+            npz.close()
             targets = [o.object_id for o in scene.objects if not o.is_distractor]
             queries = select_queries(
                 targets,
@@ -693,7 +687,7 @@ def _generate(root: Path, seed: int, s: WorldSettings, key: str) -> None:
             "format": TRUTH_FORMAT,
             "version": 1,
             "seed": int(seed),
-            "settings": _settings_json(s),
+            "settings": dataclasses.asdict(s),
             "scenes": truth_scenes,
             "clips": truth_clips,
             "queries": world.truth_queries,
@@ -714,7 +708,7 @@ def _generate(root: Path, seed: int, s: WorldSettings, key: str) -> None:
         extra={
             "generator": GENERATOR,
             "seed": int(seed),
-            "settings": _settings_json(s),
+            "settings": dataclasses.asdict(s),
             "world_hash": key,
         },
     )

@@ -27,6 +27,7 @@ vignetting, a linear motion blur, sensor noise and 8-bit quantisation.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import cv2
@@ -203,7 +204,7 @@ class Renderer:
         t = [(np.where(inv[a] > 0, half[a], -half[a]) - o[a]) * inv[a] for a in range(3)]
         axis = _argmin3(*t)
         depth = np.minimum(np.minimum(t[0], t[1]), t[2])
-        side = np.choose(axis, [inv[0] > 0, inv[1] > 0, inv[2] > 0])
+        side = _pick3(axis, inv[0] > 0, inv[1] > 0, inv[2] > 0)
         tile = (2 * axis + side).astype(np.int32)
         p = [o[a] + depth * d[a] for a in range(3)]
         u, v = _uv(p, axis, side, half, inward=True)
@@ -242,7 +243,7 @@ class Renderer:
             tn = t_near[ys, xs]
             ax = _argmax3(mn[0][ys, xs], mn[1][ys, xs], mn[2][ys, xs])
             dsel = [dl[a][ys, xs] for a in range(3)]
-            sd = np.choose(ax, dsel) < 0
+            sd = _pick3(ax, *dsel) < 0
             pl = [ob[a] + tn * dsel[a] for a in range(3)]
             uu, vv = _uv(pl, ax, sd, hb, inward=False)
             gy, gx = ys + y0, xs + x0
@@ -295,17 +296,18 @@ class Renderer:
         cos = np.abs(n[0] * d[0] + n[1] * d[1] + n[2] * d[2]) / self.ray_length
         footprint = depth * self.ray_length * (self.texel_angle * self._tile_ppm[tile])
         footprint /= np.sqrt(np.maximum(cos, 0.05))
-        level = np.clip(np.floor(np.log2(np.maximum(footprint, 1.0)) + 0.5), 0, MIP_LEVELS - 1)
+        level = np.minimum(np.floor(np.log2(np.maximum(footprint, 1.0)) + 0.5), MIP_LEVELS - 1)
         albedo = self._sample(tile, u, v, level.astype(np.int8))
-        return np.clip(albedo * (shade[..., None] * np.float32(1.0 / 255.0)), 0.0, 1.0)
+        albedo *= shade[..., None] * np.float32(1.0 / 255.0)
+        return np.minimum(albedo, 1.0, out=albedo)
 
     def _sample(
         self, tile: np.ndarray, u: np.ndarray, v: np.ndarray, level: np.ndarray
     ) -> np.ndarray:
         """Bilinear texture lookup at each pixel's mip level, RGB float32 in [0, 255]."""
         scale_u, scale_v = self._tile_scale[0][tile], self._tile_scale[1][tile]
-        x = np.clip(u * scale_u, 0.5, self._tile_size[0][tile] - 0.5)  # texels at level 0
-        y = np.clip(v * scale_v, 0.5, self._tile_size[1][tile] - 0.5)
+        x = np.minimum(np.maximum(u * scale_u, 0.5), self._tile_size[0][tile] - 0.5)  # level 0
+        y = np.minimum(np.maximum(v * scale_v, 0.5), self._tile_size[1][tile] - 0.5)
         x += self._tile_origin[0][tile]
         y += self._tile_origin[1][tile]
         out = np.empty(tile.shape + (3,), np.float32)
@@ -341,6 +343,11 @@ def _safe_inverse(d: np.ndarray) -> np.ndarray:
     with np.errstate(divide="ignore"):
         huge = np.copysign(np.float32(1e12), d)
         return np.where(np.abs(d) > 1e-12, 1.0 / d, huge).astype(np.float32)
+
+
+def _pick3(index: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """``[a, b, c][index]`` elementwise (``np.choose``, without its slow casting)."""
+    return np.where(index == 0, a, np.where(index == 1, b, c))
 
 
 def _argmin3(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
@@ -421,12 +428,22 @@ def apply_sensor(image: np.ndarray, state: SensorState, rng: np.random.Generator
         kernel /= kernel.sum()
         img = cv2.filter2D(img, -1, kernel, borderType=cv2.BORDER_REFLECT)
     h, w = img.shape[:2]
-    if state.vignetting:
-        yy, xx = np.ogrid[:h, :w]
-        r2 = ((xx - w / 2) / (w / 2)) ** 2 + ((yy - h / 2) / (h / 2)) ** 2
-        img = img * (1.0 - state.vignetting * r2 / 2.0).astype(np.float32)[..., None]
     img = img * np.float32(state.gain * 255.0)
+    if state.vignetting:
+        img *= _vignette(h, w, state.vignetting)
     if state.noise:
-        shot = np.sqrt(np.maximum(img, 0.0) * 0.2)
-        img = img + rng.standard_normal(img.shape, np.float32) * (state.noise + shot)
-    return np.clip(img + 0.5, 0, 255).astype(np.uint8)
+        sigma = np.sqrt(np.maximum(img, 0.0) * np.float32(0.2))  # shot noise
+        sigma += np.float32(state.noise)  # read noise
+        sigma *= rng.standard_normal(img.shape, np.float32)
+        img += sigma
+    img += np.float32(0.5)
+    return np.minimum(np.maximum(img, 0.0, out=img), 255.0, out=img).astype(np.uint8)
+
+
+@functools.lru_cache(maxsize=8)
+def _vignette(h: int, w: int, strength: float) -> np.ndarray:
+    """Relative brightness ``1 - strength * r^2 / 2`` (r = 1 at the middle of the image's
+    sides), float32 ``(h, w, 1)``."""
+    yy, xx = np.ogrid[:h, :w]
+    r2 = ((xx + 0.5 - w / 2) / (w / 2)) ** 2 + ((yy + 0.5 - h / 2) / (h / 2)) ** 2
+    return (1.0 - strength * r2 / 2.0).astype(np.float32)[..., None]

@@ -23,7 +23,7 @@ the same boxes and texels, so textures are never stored on disk.
 from __future__ import annotations
 
 import functools
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -207,6 +207,7 @@ class Scene:
         furniture: the furniture pieces.
         objects: the objects, ``objects[i].object_id == i + 1``.
         lighting: the light.
+        surfaces: every surface objects may rest on (furniture, and floor strips by walls).
     """
 
     name: str
@@ -215,7 +216,7 @@ class Scene:
     furniture: tuple[Furniture, ...]
     objects: tuple[SceneObject, ...]
     lighting: Lighting
-    surfaces: tuple[Surface, ...] = field(default=())
+    surfaces: tuple[Surface, ...]
 
 
 def tile_shape(extent_u: float, extent_v: float, ppm: float) -> tuple[int, int]:
@@ -426,7 +427,7 @@ class _Builder:
                     break
 
 
-def _floor_surfaces(L: float, W: float, furniture: list[Furniture]) -> list[Surface]:
+def _floor_surfaces(L: float, W: float) -> list[Surface]:
     """Strips along the walls, between furniture, where floor objects may stand."""
     strips = [
         ((0.05, 0.6, 0.45, W - 0.6), (1.0, 0.0)),
@@ -505,7 +506,7 @@ def make_scene(rng: np.random.Generator, settings: SceneSettings = SceneSettings
     b = _Builder(rng, settings)
     room = b.room_box(room_size)
     b.layout(L, W)
-    surfaces = [s for f in b.furniture for s in f.surfaces] + _floor_surfaces(L, W, b.furniture)
+    surfaces = [s for f in b.furniture for s in f.surfaces] + _floor_surfaces(L, W)
     footprints = [f.footprint for f in b.furniture]
 
     n_total = int(rng.integers(settings.objects[0], settings.objects[1] + 1))

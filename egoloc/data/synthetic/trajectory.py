@@ -16,6 +16,7 @@ import heapq
 from dataclasses import dataclass
 
 import numpy as np
+from scipy import ndimage
 
 from egoloc.data.synthetic.scene import Scene
 from egoloc.geometry.pose import look_at, rotation_about_axis
@@ -104,8 +105,6 @@ class FloorGrid:
 
     @staticmethod
     def _largest_component(free: np.ndarray) -> np.ndarray:
-        from scipy import ndimage
-
         labels, n = ndimage.label(free)
         if n == 0:
             return free
