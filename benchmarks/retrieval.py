@@ -10,7 +10,8 @@ On a synthetic world made from ``--seed``, with the shipped retrieval model (or
   ``floor_s_per_frame`` (the bare detector forward on frames already in memory, the floor),
   ``one_query_s_per_frame`` (:func:`score_clip` with the query of the largest query frame, so
   both runs search the same frames) and ``four_queries_s_per_frame`` (the four queries in one
-  pass); each the best of ``--repeats`` interleaved runs.
+  pass); each the best wall-clock time of ``--repeats`` interleaved runs, with the CPU time of
+  the process beside it (``cpu_s_per_frame``: steadier on a shared machine).
 
 Usage::
 
@@ -108,14 +109,15 @@ def selection_figures(
     }
 
 
-def _timed(fn: Callable[[], Any], device: torch.device) -> float:
+def _timed(fn: Callable[[], Any], device: torch.device) -> tuple[float, float]:
+    """Wall-clock and CPU seconds (this process, all threads) of ``fn()``."""
     if device.type == "cuda":
         torch.cuda.synchronize(device)
-    t = time.perf_counter()
+    wall, cpu = time.perf_counter(), time.process_time()
     fn()
     if device.type == "cuda":
         torch.cuda.synchronize(device)
-    return time.perf_counter() - t
+    return time.perf_counter() - wall, time.process_time() - cpu
 
 
 def speed_figures(
@@ -154,17 +156,20 @@ def speed_figures(
         "four": lambda: score_clip(model, manifest.frames, clip, four, scoring),
     }
     model.detector(batches[0])  # warm-up
-    best = {name: float("inf") for name in runs}
-    for _ in range(repeats):
+    wall = {name: float("inf") for name in runs}
+    cpu = dict(wall)
+    for _ in range(repeats):  # interleaved, so a busy spell of a shared machine hits all three
         for name, fn in runs.items():
-            best[name] = min(best[name], _timed(fn, device))
+            w, c = _timed(fn, device)
+            wall[name], cpu[name] = min(wall[name], w), min(cpu[name], c)
     n = len(frames)
     return {
-        "floor_s_per_frame": best["floor"] / n,
-        "one_query_s_per_frame": best["one"] / n,
-        "four_queries_s_per_frame": best["four"] / n,
-        "one_query_over_floor": best["one"] / best["floor"],
-        "four_queries_over_one": best["four"] / best["one"],
+        "floor_s_per_frame": wall["floor"] / n,
+        "one_query_s_per_frame": wall["one"] / n,
+        "four_queries_s_per_frame": wall["four"] / n,
+        "one_query_over_floor": wall["one"] / wall["floor"],
+        "four_queries_over_one": wall["four"] / wall["one"],
+        "cpu_s_per_frame": {name: cpu[name] / n for name in runs},
         "speed_clip": clip,
         "speed_frames": n,
     }
