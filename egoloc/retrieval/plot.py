@@ -44,7 +44,7 @@ def score_figure(
         title: the plot title (default: the query id and strategy).
     """
     config = config or PeakConfig()
-    fig = Figure(figsize=(10, 3.2), dpi=100)
+    fig = Figure(figsize=(11, 3.2), dpi=100)
     FigureCanvasAgg(fig)
     ax = fig.add_subplot()
     frames = response.frames
@@ -95,7 +95,7 @@ def score_figure(
     ax.set_ylabel("top-1 score")
     strategy = f" ({response.strategy})" if response.strategy else ""
     ax.set_title(title or f"{response.query_id}{strategy}")
-    ax.legend(loc="upper left", fontsize=8, ncol=3)
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)  # outside the data
     fig.tight_layout()
     return fig
 
