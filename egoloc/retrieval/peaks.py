@@ -9,8 +9,9 @@ zero score at each end so that a response running into the start or the end of t
 (the object seen right up to the query frame) still forms a peak, and handed to
 :func:`scipy.signal.find_peaks` with the paper's settings (``distance`` 25, ``width`` 3,
 ``prominence`` 0.2, ``wlen`` 50, ``rel_height`` 0.5). When no peak passes those filters, the
-maximum of the smoothed signal stands in for one (``fallback_to_max``), unless it is zero.
-Peaks whose smoothed score is below ``score_threshold`` are then dropped.
+maximum of the smoothed signal (its latest sample, on a tie) stands in for one
+(``fallback_to_max``), unless it is zero. Peaks whose smoothed score is below
+``score_threshold`` are then dropped.
 
 Selection strategies (``PeakConfig.strategy``):
 
@@ -148,7 +149,8 @@ def find_signal_peaks(signal: np.ndarray, config: PeakConfig | None = None) -> S
     )
     peaks = peaks.astype(np.int64) - 1
     if peaks.size == 0 and config.fallback_to_max and smoothed.max() > 0:
-        peaks = np.array([int(np.argmax(smoothed))], dtype=np.int64)
+        latest_max = smoothed.size - 1 - int(np.argmax(smoothed[::-1]))
+        peaks = np.array([latest_max], dtype=np.int64)
     if config.score_threshold is not None:
         peaks = peaks[smoothed[peaks] >= config.score_threshold]
     return SignalPeaks(smoothed, peaks)

@@ -84,7 +84,7 @@ def test_prominence_and_fallback() -> None:
     assert select_frames(s, "all_peaks").tolist() == [105]  # 0.15 is not prominent enough
     weak = boxes(150, (20, 31, 0.15))
     # nothing passes: the maximum stands in, unless disabled
-    assert select_frames(weak, "last_peak").tolist() == [20]
+    assert select_frames(weak, "last_peak").tolist() == [30]  # the latest sample of the max
     off = PeakConfig(fallback_to_max=False)
     assert select_frames(weak, "last_peak", off).size == 0
     assert select_frames(np.zeros(80), "last_peak").size == 0  # nothing ever scored
