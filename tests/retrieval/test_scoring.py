@@ -19,6 +19,7 @@ import pytest
 import torch
 from torch import nn
 
+from egoloc.cli import main as cli_main
 from egoloc.data.ego4d import ClipInfo, FrameBox, QueryKey, VQ2DQuery, write_vq2d
 from egoloc.data.frames import FrameSource
 from egoloc.data.manifest import Manifest
@@ -281,23 +282,25 @@ def test_bad_config() -> None:
         ScoringConfig(batch_size=0)
 
 
+TINY_DETECTOR = dict(
+    backbone="resnet18",
+    weights=None,
+    num_proposals=16,
+    roi_size=4,
+    min_size=48,
+    max_size=64,
+    fpn_channels=16,
+    returned_layers=[1, 2],
+    anchor_sizes=[8, 16, 32],
+)
+TINY_HEAD = dict(in_channels=16, channels=16, num_blocks=1, hidden=16, embed_dim=8, groups=4)
+
+
 def test_real_detector_and_head(source: FrameSource) -> None:
     """The real frozen detector and Siamese head (random weights, tiny) on the same clip."""
     torch.manual_seed(0)
-    detector = FrozenDetector(
-        DetectorConfig(
-            backbone="resnet18",
-            weights=None,
-            num_proposals=16,
-            roi_size=4,
-            min_size=48,
-            max_size=64,
-            fpn_channels=16,
-            returned_layers=(1, 2),
-            anchor_sizes=(8, 16, 32),
-        )
-    )
-    head = SiameseHead(HeadConfig(16, 16, num_blocks=1, hidden=16, embed_dim=8, groups=4))
+    detector = FrozenDetector(DetectorConfig(**TINY_DETECTOR))
+    head = SiameseHead(HeadConfig(**TINY_HEAD))
     model = RetrievalModel(detector, head, CropConfig(context=2, size=32))
     seen: list[int] = []
     detector.register_forward_hook(lambda _m, args, _out: seen.append(len(args[0])))
@@ -346,3 +349,45 @@ def test_retrieve_dataset_refusals(source: FrameSource, tmp_path: Path) -> None:
         retrieve_dataset(manifest, FakeModel(), tmp_path / "w", oracle, QUIET)
     with pytest.raises(InputError, match="clips with valid queries"):
         retrieve_dataset(manifest, FakeModel(), tmp_path / "w", clips=["clip-9"])
+
+
+def test_retrieve_command(source: FrameSource, tmp_path: Path, capsys) -> None:
+    """``egoloc retrieve`` with a checkpoint file (random tiny head, random detector)."""
+    head = SiameseHead(HeadConfig(**TINY_HEAD))
+    ckpt = tmp_path / "model.pt"
+    torch.save(
+        {
+            "hyper_parameters": {
+                "detector": TINY_DETECTOR,
+                "head": TINY_HEAD,
+                "crop": {"context": 2, "size": 32},
+            },
+            "state_dict": {f"head.{k}": v for k, v in head.state_dict().items()},
+        },
+        ckpt,
+    )
+    manifest = write_dataset(tmp_path / "data", source, [RED_Q, GREEN_Q])
+    out = tmp_path / "out" / "vq2d.json"
+    argv = [
+        "retrieve",
+        "--dataset",
+        str(manifest.root),
+        "--checkpoint",
+        str(ckpt),
+        "--work",
+        str(tmp_path / "work"),
+        "--out",
+        str(out),
+        "--strategy",
+        "top_peak",
+        "--batch-size",
+        "8",
+    ]
+    assert cli_main(argv) == 0
+    assert "2 queries" in capsys.readouterr().out
+    result = VQ2DResult.load(out)
+    assert [q.frames.size for q in result.queries] == [28, 40]
+    assert all(q.strategy == "top_peak" and len(q.selected) == 1 for q in result.queries)
+    argv[argv.index(str(ckpt))] = str(tmp_path / "missing.pt")
+    assert cli_main(argv) == 2
+    assert "missing.pt" in capsys.readouterr().err
