@@ -26,15 +26,15 @@ trainer:
         logging_interval: step
 model:
   detector:
-    backbone: resnet18
+    backbone: timm:resnet10t
     weights: asset:detector_synthetic.pt
-    num_proposals: 100
+    num_proposals: 200
     roi_size: 7
-    min_size: 240
-    max_size: 320
+    min_size: 360
+    max_size: 480
     fpn_channels: 64
     returned_layers: [1, 2, 3]
-    anchor_sizes: [16, 32, 64, 128]
+    anchor_sizes: [8, 16, 32, 64]
     aspect_ratios: [0.5, 1.0, 2.0]
     pre_nms_top_n: 600
     nms_threshold: 0.7

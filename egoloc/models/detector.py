@@ -11,6 +11,10 @@ Conventions (owned here):
 - Features are RoIAlign crops (``roi_size`` x ``roi_size``, ``aligned=True``) of the FPN level
   p3, the output of ResNet ``layer2`` after the FPN (stride 8 of the resized image; torchvision
   key ``'1'`` when every layer is returned).
+- Backbones: a torchvision ResNet (``resnet50``: the paper's, the COCO checkpoint's) or, for CPU
+  work, any timm model that has ``features_only`` (``timm:NAME``, e.g. ``timm:resnet10t``).
+  ``returned_layers`` number the feature levels as ResNet layers do whatever the backbone:
+  level k has stride ``2 ** (k + 1)`` (so p3, stride 8, is level 2).
 - A visual crop ``(3, s, s)`` goes through the same normalisation and backbone, and its feature
   is RoIAlign over the whole crop on p3.
 
@@ -30,6 +34,7 @@ import hashlib
 import io
 import logging
 import os
+from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -48,7 +53,7 @@ from torchvision.models.detection.rpn import (
 )
 from torchvision.models.detection.transform import GeneralizedRCNNTransform
 from torchvision.ops import FrozenBatchNorm2d, roi_align
-from torchvision.ops.feature_pyramid_network import LastLevelMaxPool
+from torchvision.ops.feature_pyramid_network import FeaturePyramidNetwork, LastLevelMaxPool
 
 from egoloc.errors import InputError
 from egoloc.utils.io import atomic_path
@@ -78,7 +83,7 @@ class DetectorConfig:
     """Settings of the frozen detector.
 
     Args:
-        backbone: torchvision ResNet name (``resnet18`` ... ``resnet152``).
+        backbone: torchvision ResNet name (``resnet18`` ... ``resnet152``) or ``timm:NAME``.
         weights: ``"coco"``, ``"asset:NAME"``, a checkpoint path, or ``None`` (random).
         num_proposals: K, proposals kept per image after NMS (the paper: 1000).
         roi_size: S, the RoIAlign output size (the paper: 14).
@@ -114,8 +119,10 @@ class DetectorConfig:
         self.anchor_sizes = tuple(int(v) for v in self.anchor_sizes)
         self.aspect_ratios = tuple(float(v) for v in self.aspect_ratios)
         src = "detector config"
-        if self.backbone not in RESNETS:
-            raise InputError(src, "backbone", f"one of {', '.join(RESNETS)}", self.backbone)
+        if self.backbone not in RESNETS and not self.backbone.startswith("timm:"):
+            raise InputError(
+                src, "backbone", f"one of {', '.join(RESNETS)} or timm:NAME", self.backbone
+            )
         if 2 not in self.returned_layers or sorted(set(self.returned_layers)) != list(
             self.returned_layers
         ):
@@ -165,10 +172,49 @@ class DetectorOutput:
     extra_features: list[Tensor] | None = field(default=None)
 
 
+class TimmFPN(nn.Module):
+    """A timm ``features_only`` model under torchvision's FPN (same output keys and layout)."""
+
+    def __init__(self, name: str, levels: tuple[int, ...], out_channels: int) -> None:
+        super().__init__()
+        import timm  # only the timm backbones need it
+
+        try:
+            probe = timm.create_model(name, pretrained=False, features_only=True)
+        except RuntimeError as e:  # unknown model name
+            raise InputError("detector config", "backbone", "a timm model name", name) from e
+        reductions = probe.feature_info.reduction()
+        wanted = [2 ** (k + 1) for k in levels]
+        if not set(wanted) <= set(reductions):
+            raise InputError(
+                "detector config",
+                "returned_layers",
+                f"levels whose strides {wanted} {name} has (it has {reductions})",
+                levels,
+            )
+        indices = tuple(reductions.index(r) for r in wanted)
+        self.body = timm.create_model(
+            name, pretrained=False, features_only=True, out_indices=indices
+        )
+        self.fpn = FeaturePyramidNetwork(
+            self.body.feature_info.channels(), out_channels, extra_blocks=LastLevelMaxPool()
+        )
+        self.out_channels = out_channels
+
+    def forward(self, x: Tensor) -> dict[str, Tensor]:
+        return self.fpn(OrderedDict((str(i), f) for i, f in enumerate(self.body(x))))
+
+
 def build_backbone(
     config: DetectorConfig, norm_layer: Callable[..., nn.Module] = FrozenBatchNorm2d
-) -> BackboneWithFPN:
-    """ResNet + FPN (+ max-pooled top level), laid out as torchvision's ``backbone.*`` keys."""
+) -> nn.Module:
+    """ResNet (or timm) + FPN (+ max-pooled top level), as torchvision's ``backbone.*`` keys.
+
+    timm backbones keep their own BatchNorm: in eval mode (the frozen detector is always in eval
+    mode) it is the same as a frozen one.
+    """
+    if config.backbone.startswith("timm:"):
+        return TimmFPN(config.backbone[len("timm:") :], config.returned_layers, config.fpn_channels)
     body = getattr(resnet, config.backbone)(weights=None, norm_layer=norm_layer)
     stage2 = body.inplanes // 8  # channels of layer 1 (64 for ResNet-18/34, 256 for ResNet-50+)
     return BackboneWithFPN(
