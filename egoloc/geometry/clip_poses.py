@@ -46,9 +46,9 @@ def pose_settings_hash(
     conf: SfMConfig,
     camera: Camera | None,
 ) -> str:
-    """The fingerprint a cached result must carry to be reused."""
+    """The fingerprint a cached result must carry to be reused (threads do not count)."""
     return settings_hash(
-        conf,
+        dataclasses.replace(conf, num_threads=0),
         None if camera is None else camera.to_dict(),
         sorted((int(fn), str(p)) for fn, p in frames),
         None if renderings is None else renderings.fingerprint(),

@@ -319,30 +319,31 @@ def register(
     match_renderings(db_path, names, poses, conf)
     ids = image_ids_by_name(db_path)
     frames = {fn: image_id for fn, (image_id, _) in frame_images(db_path).items()}
-    found: dict[int, Localization] = localize_images(
-        db_path,
-        [ids[n] for n in names],
-        poses,
-        frames,
-        camera,
-        conf,
-        estimate_focal=renderings.camera is None,
-        desc="localising renderings",
-    )
     by_id = {ids[n]: n for n in names}
-    registrations = []
+    registrations, localized = [], set()
     for model in np.unique(poses.model_id[poses.model_id >= 0]):
-        locs = [(by_id[i], loc) for i, loc in found.items() if loc.model_id == model]
+        found: dict[int, Localization] = localize_images(
+            db_path,
+            [ids[n] for n in names],
+            poses,
+            frames,
+            camera,
+            conf,
+            estimate_focal=renderings.camera is None,
+            desc=f"localising renderings (model {model})",
+            model_ids=[int(model)],
+        )
+        localized.update(found)
         registrations.append(
             estimate_registration(
                 int(model),
-                [n for n, _ in locs],
-                np.array([loc.T_world_cam[:3, 3] for _, loc in locs]).reshape(-1, 3),
-                np.array([centres[n] for n, _ in locs]).reshape(-1, 3),
+                [by_id[i] for i in found],
+                np.array([loc.T_world_cam[:3, 3] for loc in found.values()]).reshape(-1, 3),
+                np.array([centres[by_id[i]] for i in found]).reshape(-1, 3),
                 conf,
             )
         )
-    report["localized"] = len(found)
+    report["localized"] = len(localized)
     report["models"] = [
         {
             "model_id": r.model_id,
@@ -365,14 +366,15 @@ def register(
         reasons = "; ".join(r.failure or "" for r in registrations)
         return _failed(
             poses,
-            f"registration failed: {len(found)} of {len(names)} renderings localised ({reasons})",
+            f"registration failed: {len(localized)} of {len(names)} renderings localised "
+            f"({reasons})",
             report,
             t,
         )
     out = apply_registration(poses, registrations)
     log.info(
         "registered: %d renderings localised, residual %.3f m, scale %.4f",
-        len(found),
+        len(localized),
         out.sim3_residual,
         out.sim3.scale,
     )

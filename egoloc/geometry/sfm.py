@@ -13,9 +13,11 @@ explicitly marked unposed.
    mapper, every model kept;
 5. :func:`merge_models`: models that share registered frames are aligned into the largest
    one; the others stay separate, told apart by ``model_id``;
-6. :func:`localize_unregistered`: frames the mapper left out are matched to their nearest
-   posed frames, their 2D-3D correspondences found through those matches, and their poses
-   estimated and refined by pycolmap (LO-RANSAC then non-linear refinement).
+6. :func:`localize_unregistered`: frames the mapper left out are matched again (guided
+   matching) to their nearest posed frames; their 2D-3D correspondences come through those
+   matches (keypoints of posed frames that see map points, plus keypoints seen by two or
+   more posed frames, triangulated from their poses) and their poses are estimated and
+   refined by pycolmap (LO-RANSAC, then non-linear refinement).
 
 Conventions: poses follow :mod:`egoloc.geometry.pose` (``T_world_cam``; COLMAP's
 ``cam_from_world`` is converted only there); pixel coordinates follow
@@ -25,9 +27,11 @@ A frame's pose has a source: ``"mapper"`` (registered by the mapper), ``"localiz
 quality is the number of 2D-3D inliers supporting it and, for localised frames, the inlier
 ratio of its correspondences.
 
-Resuming: ``work_dir/state.json`` holds the hash of the settings and the steps done. When the
-settings differ the folder is rebuilt; a step not recorded as done (an interrupted run) is
-redone from its start; a database that SQLite cannot read is rebuilt from scratch.
+Resuming: ``work_dir/state.json`` (:class:`StepLog`) records each step done with the hash of
+the settings it used. Other frames, intrinsics or feature settings rebuild the folder; other
+matching or mapping settings redo matching and mapping; a step not recorded (an interrupted
+run) is redone from its start, and a database that SQLite cannot read is rebuilt.
+Localisation is recomputed on every call (it takes seconds).
 """
 
 from __future__ import annotations
@@ -53,6 +57,7 @@ from tqdm import tqdm
 
 from egoloc.errors import EgolocError, InputError
 from egoloc.geometry.camera import MODELS, Camera
+from egoloc.geometry.localize import triangulate
 from egoloc.geometry.pose import Sim3, pose_from_colmap
 from egoloc.utils.io import atomic_path, read_json, settings_hash, write_json
 
@@ -93,6 +98,7 @@ class SfMConfig:
     vocab_tree_path: str | None = None  # enables loop detection
     loop_detection_period: int = 10
     two_view_min_inliers: int = 15
+    guided_matching: bool = False  # more matches along each verified epipolar geometry
     # mapping
     mapper: str = "incremental"  # or "global"
     abs_pose_min_num_inliers: int = 15
@@ -103,10 +109,13 @@ class SfMConfig:
     # localisation of unregistered frames
     localize: bool = True
     loc_neighbors: int = 10  # nearest posed frames each unposed frame is matched against
+    loc_guided_matching: bool = True  # match those pairs again with guided matching
     loc_rounds: int = 2  # localised frames serve as references in the next round
     loc_min_inliers: int = 15
     loc_min_inlier_ratio: float = 0.1
     loc_max_error: float = 8.0  # pixels
+    loc_min_tri_angle: float = 2.0  # degrees: parallax of points triangulated for localisation
+    loc_tri_max_error: float = 4.0  # pixels: their reprojection error in every reference
     # self-calibration (egoloc.geometry.calibration)
     calib_num_frames: int = 100
     calib_min_sharpness: float = 100.0  # variance of the Laplacian
@@ -676,10 +685,11 @@ def extract_features(
 
 
 def _matching_options(
-    conf: SfMConfig,
+    conf: SfMConfig, guided: bool = False
 ) -> tuple[pycolmap.FeatureMatchingOptions, pycolmap.TwoViewGeometryOptions]:
     matching = pycolmap.FeatureMatchingOptions()
     matching.num_threads = _num_threads(conf)
+    matching.guided_matching = guided
     verification = pycolmap.TwoViewGeometryOptions()
     verification.min_num_inliers = conf.two_view_min_inliers
     verification.ransac.random_seed = conf.seed
@@ -689,7 +699,7 @@ def _matching_options(
 def match_sequential(db_path: Path, conf: SfMConfig) -> None:
     """Match each image to its ``conf.overlap`` successors in name order (plus quadratic
     steps); loop detection with ``conf.vocab_tree_path`` when given."""
-    matching, verification = _matching_options(conf)
+    matching, verification = _matching_options(conf, conf.guided_matching)
     pairing = pycolmap.SequentialPairingOptions()
     pairing.overlap = conf.overlap
     pairing.quadratic_overlap = conf.quadratic_overlap
@@ -712,11 +722,27 @@ def match_sequential(db_path: Path, conf: SfMConfig) -> None:
         )
 
 
-def match_pairs(db_path: Path, pairs: Sequence[tuple[str, str]], conf: SfMConfig) -> None:
-    """Match and verify given image pairs (by name); pairs already matched are skipped."""
+def match_pairs(
+    db_path: Path, pairs: Sequence[tuple[str, str]], conf: SfMConfig, guided: bool = False
+) -> None:
+    """Match and verify given image pairs (by name).
+
+    Args:
+        guided: match again with guided matching (more matches along the epipolar geometry
+            of the verified ones), replacing earlier matches of these pairs; otherwise pairs
+            already matched are skipped.
+    """
     if not pairs:
         return
-    matching, verification = _matching_options(conf)
+    if guided:
+        ids = image_ids_by_name(db_path)
+        with open_database(db_path) as db:
+            for a, b in pairs:
+                if db.exists_matches(ids[a], ids[b]):
+                    db.delete_matches(ids[a], ids[b])
+                if db.exists_two_view_geometry(ids[a], ids[b]):
+                    db.delete_two_view_geometry(ids[a], ids[b])
+    matching, verification = _matching_options(conf, guided)
     pairing = pycolmap.ImportedPairingOptions()
     with atomic_path(db_path.parent / "pairs.txt") as tmp:
         tmp.write_text("".join(f"{a} {b}\n" for a, b in pairs))
@@ -918,7 +944,9 @@ class Localization:
         model_id: the model whose points it was posed against.
         keypoints: inlier keypoint indices of the image, shape ``(M,)``.
         pixels: their pixels, shape ``(M, 2)``.
-        point_ids: the points they see, indices into the map's points, shape ``(M,)``.
+        points: the world points they see, shape ``(M, 3)``.
+        point_ids: indices of those points in the map, -1 for points triangulated for this
+            image (not in the map yet), shape ``(M,)``.
         num_correspondences: 2D-3D correspondences tried.
         camera: the intrinsics used (refined when the focal length was estimated).
     """
@@ -927,18 +955,48 @@ class Localization:
     model_id: int
     keypoints: np.ndarray
     pixels: np.ndarray
+    points: np.ndarray
     point_ids: np.ndarray
     num_correspondences: int
     camera: Camera
 
     @property
     def inlier_ratio(self) -> float:
+        """Inliers over correspondences tried."""
         return len(self.point_ids) / max(self.num_correspondences, 1)
 
 
-def _pair_matches(db: pycolmap.Database, image_id: int, ref_id: int) -> np.ndarray:
+@dataclass(frozen=True)
+class Reference:
+    """A posed image of the map, as a reference for localising others.
+
+    Attributes:
+        T_world_cam: its pose, shape ``(4, 4)``.
+        keypoints: its keypoints that see map points, shape ``(M,)``.
+        point_ids: the points they see, shape ``(M,)``.
+    """
+
+    T_world_cam: np.ndarray
+    keypoints: np.ndarray
+    point_ids: np.ndarray
+
+
+def map_references(poses: ClipPoses, frame_ids: dict[int, int]) -> dict[int, dict[int, Reference]]:
+    """The posed frames of every model as references, by model id then database image id."""
+    refs: dict[int, dict[int, Reference]] = {}
+    for i, fn in enumerate(poses.frame_numbers):
+        if poses.source[i] == "none" or int(fn) not in frame_ids:
+            continue
+        sl = slice(poses.obs_offsets[i], poses.obs_offsets[i + 1])
+        refs.setdefault(int(poses.model_id[i]), {})[frame_ids[int(fn)]] = Reference(
+            poses.T_world_cam[i], poses.obs_keypoints[sl], poses.obs_point_ids[sl]
+        )
+    return refs
+
+
+def pair_matches(db: pycolmap.Database, image_id: int, ref_id: int) -> np.ndarray:
     """Keypoint index pairs ``(M, 2)`` (image, reference): the verified inliers when the pair
-    passed geometric verification, else the raw descriptor matches."""
+    passed geometric verification, else the raw descriptor matches (empty if unmatched)."""
     geometry = db.read_two_view_geometry(image_id, ref_id)
     if geometry.config not in (
         pycolmap.TwoViewGeometryConfiguration.UNDEFINED,
@@ -946,45 +1004,89 @@ def _pair_matches(db: pycolmap.Database, image_id: int, ref_id: int) -> np.ndarr
     ):
         inliers = np.asarray(geometry.inlier_matches)
         if len(inliers):
-            return inliers.reshape(-1, 2)
+            return inliers.reshape(-1, 2).astype(np.int64)
     if not db.exists_matches(image_id, ref_id):
         return np.zeros((0, 2), dtype=np.int64)
-    return np.asarray(db.read_matches(image_id, ref_id)).reshape(-1, 2)
+    return np.asarray(db.read_matches(image_id, ref_id)).reshape(-1, 2).astype(np.int64)
 
 
 def correspondences_2d3d(
-    db: pycolmap.Database,
-    image_id: int,
-    refs: dict[int, tuple[np.ndarray, np.ndarray]],
+    matches: dict[int, np.ndarray], refs: dict[int, Reference]
 ) -> tuple[np.ndarray, np.ndarray]:
     """2D-3D correspondences of an image through its matches to posed reference images.
 
     Args:
-        db: the database.
-        image_id: the image to pose.
-        refs: for each reference image id, ``(keypoint indices (M,), point ids (M,))`` of its
-            keypoints that see map points.
+        matches: keypoint index pairs ``(M, 2)`` (image, reference) per reference image id.
+        refs: the references (their keypoints that see map points).
 
     Returns:
         ``(keypoint indices (K,), point ids (K,))``, unique pairs.
     """
     kps, pids = [], []
-    for ref_id, (ref_kp, ref_pid) in refs.items():
-        if not len(ref_kp):
+    for ref_id, m in matches.items():
+        ref = refs.get(ref_id)
+        if ref is None or not len(ref.keypoints) or not len(m):
             continue
-        matches = _pair_matches(db, image_id, ref_id)
-        if not len(matches):
-            continue
-        lookup = np.full(int(max(ref_kp.max(), matches[:, 1].max())) + 1, -1, dtype=np.int64)
-        lookup[ref_kp] = ref_pid
-        pid = lookup[matches[:, 1]]
+        lookup = np.full(int(max(ref.keypoints.max(), m[:, 1].max())) + 1, -1, dtype=np.int64)
+        lookup[ref.keypoints] = ref.point_ids
+        pid = lookup[m[:, 1]]
         keep = pid >= 0
-        kps.append(matches[keep, 0].astype(np.int64))
+        kps.append(m[keep, 0])
         pids.append(pid[keep])
     if not kps:
         return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
     pairs = np.unique(np.stack([np.concatenate(kps), np.concatenate(pids)], axis=1), axis=0)
     return pairs[:, 0], pairs[:, 1]
+
+
+def triangulated_correspondences(
+    matches: dict[int, np.ndarray],
+    refs: dict[int, Reference],
+    ref_keypoints: dict[int, np.ndarray],
+    skip: np.ndarray,
+    camera: Camera,
+    conf: SfMConfig,
+) -> tuple[np.ndarray, np.ndarray]:
+    """New 2D-3D correspondences of an image: its keypoints matched in two or more posed
+    references, triangulated from those references' known poses.
+
+    This recovers images whose overlap with the map lies in keypoints the mapper never
+    triangulated (fast turns: a frame shares little with each neighbour, but its neighbours
+    on either side share that little with each other through it).
+
+    Args:
+        matches: keypoint index pairs ``(M, 2)`` (image, reference) per reference image id.
+        refs: the references (their poses).
+        ref_keypoints: pixels of every keypoint of each reference, ``(N, 2)`` per image id.
+        skip: keypoints of the image that already have a correspondence, shape ``(S,)``.
+        camera: the references' intrinsics.
+        conf: ``loc_min_tri_angle`` (degrees) and ``loc_tri_max_error`` (pixels).
+
+    Returns:
+        ``(keypoint indices (K,), world points (K, 3))``.
+    """
+    views: dict[int, list[tuple[int, int]]] = {}
+    skipped = set(np.asarray(skip).tolist())
+    for ref_id, m in matches.items():
+        if ref_id not in refs:
+            continue
+        for k, r in m:
+            if int(k) not in skipped:
+                views.setdefault(int(k), []).append((ref_id, int(r)))
+    kps, points = [], []
+    for k, seen in views.items():
+        if len(seen) < 2:
+            continue
+        pixels = np.array([ref_keypoints[ref_id][r] for ref_id, r in seen])
+        T = np.stack([refs[ref_id].T_world_cam for ref_id, _ in seen])
+        try:
+            point, errors = triangulate(pixels, camera, T, min_parallax_deg=conf.loc_min_tri_angle)
+        except ValueError:
+            continue
+        if np.all(errors < conf.loc_tri_max_error):
+            kps.append(k)
+            points.append(point)
+    return np.array(kps, dtype=np.int64), np.array(points, dtype=np.float64).reshape(-1, 3)
 
 
 def estimate_pose(
@@ -1039,12 +1141,15 @@ def localize_images(
     conf: SfMConfig,
     estimate_focal: bool = False,
     desc: str = "localising",
+    model_ids: Sequence[int] | None = None,
 ) -> dict[int, Localization]:
     """Pose images against the map of ``poses`` through their matches to its posed frames.
 
-    For each model, the image's matches to that model's frames give 2D-3D correspondences;
-    the model with the most is used. Poses with fewer than ``conf.loc_min_inliers`` inliers
-    or an inlier ratio under ``conf.loc_min_inlier_ratio`` are rejected.
+    For each model, the image's matches to that model's frames give 2D-3D correspondences
+    (:func:`correspondences_2d3d`, plus :func:`triangulated_correspondences` for keypoints
+    matched in several posed frames but seeing no map point); the model with the most is
+    used. Poses with fewer than ``conf.loc_min_inliers`` inliers or an inlier ratio under
+    ``conf.loc_min_inlier_ratio`` are rejected.
 
     Args:
         db_path: the database holding the images' features and their matches.
@@ -1053,36 +1158,49 @@ def localize_images(
         frame_ids: database image id of every clip frame.
         camera: the images' intrinsics.
         estimate_focal: estimate the focal length (images of unknown intrinsics).
+        model_ids: the models to try (default: all).
 
     Returns:
         The poses found, by image id.
     """
-    refs_by_model: dict[int, dict[int, tuple[np.ndarray, np.ndarray]]] = {}
-    for i, fn in enumerate(poses.frame_numbers):
-        if poses.source[i] == "none" or int(fn) not in frame_ids:
-            continue
-        sl = slice(poses.obs_offsets[i], poses.obs_offsets[i + 1])
-        refs_by_model.setdefault(int(poses.model_id[i]), {})[frame_ids[int(fn)]] = (
-            poses.obs_keypoints[sl],
-            poses.obs_point_ids[sl],
-        )
+    refs_by_model = map_references(poses, frame_ids)
+    if model_ids is not None:
+        refs_by_model = {m: refs for m, refs in refs_by_model.items() if m in set(model_ids)}
+    ref_keypoints: dict[int, np.ndarray] = {}
     found: dict[int, Localization] = {}
     with open_database(db_path) as db:
         for image_id in tqdm(list(image_ids), desc=desc, unit="image", leave=False):
-            keypoints = np.asarray(db.read_keypoints(int(image_id)))
+            image_id = int(image_id)
+            keypoints = np.asarray(db.read_keypoints(image_id))
             if not len(keypoints):
                 continue
             best = None
             for model_id, refs in refs_by_model.items():
-                kp, pid = correspondences_2d3d(db, int(image_id), refs)
-                if best is None or len(kp) > len(best[1]):
-                    best = (model_id, kp, pid)
+                matches = {
+                    r: pair_matches(db, image_id, r) for r in refs if db.exists_matches(image_id, r)
+                }
+                matches = {r: m for r, m in matches.items() if len(m)}
+                kp, pid = correspondences_2d3d(matches, refs)
+                for r in matches:
+                    if r not in ref_keypoints:
+                        ref_keypoints[r] = np.asarray(db.read_keypoints(r))[:, :2].astype(
+                            np.float64
+                        )
+                kp_new, xyz_new = triangulated_correspondences(
+                    matches, refs, ref_keypoints, kp, poses.camera, conf
+                )
+                candidate = (
+                    model_id,
+                    np.concatenate([kp, kp_new]),
+                    np.concatenate([poses.points3d[pid], xyz_new]),
+                    np.concatenate([pid, np.full(len(kp_new), -1, dtype=np.int64)]),
+                )
+                if best is None or len(candidate[1]) > len(best[1]):
+                    best = candidate
             if best is None or len(best[1]) < conf.loc_min_inliers:
                 continue
-            model_id, kp, pid = best
-            estimate = estimate_pose(
-                keypoints[kp, :2], poses.points3d[pid], camera, conf, estimate_focal
-            )
+            model_id, kp, xyz, pid = best
+            estimate = estimate_pose(keypoints[kp, :2], xyz, camera, conf, estimate_focal)
             if estimate is None:
                 continue
             T, mask, used = estimate
@@ -1091,6 +1209,7 @@ def localize_images(
                 model_id,
                 kp[mask],
                 keypoints[kp[mask], :2].astype(np.float64),
+                xyz[mask],
                 pid[mask],
                 len(kp),
                 used,
@@ -1099,24 +1218,19 @@ def localize_images(
                 len(loc.point_ids) >= conf.loc_min_inliers
                 and loc.inlier_ratio >= conf.loc_min_inlier_ratio
             ):
-                found[int(image_id)] = loc
+                found[image_id] = loc
     return found
 
 
 def _neighbour_pairs(
-    targets: Sequence[int], posed: Sequence[int], names: dict[int, str], k: int, db_path: Path
+    targets: Sequence[int], posed: Sequence[int], names: dict[int, str], k: int
 ) -> list[tuple[str, str]]:
-    """Pairs of each target frame with its ``k`` nearest posed frames (by frame number) that
-    it has not been matched with yet."""
+    """Pairs of each target frame with its ``k`` nearest posed frames (by frame number)."""
     posed_arr = np.array(sorted(posed), dtype=np.int64)
-    ids = frame_image_ids(db_path)
     pairs = []
-    with open_database(db_path) as db:
-        for t in targets:
-            order = np.argsort(np.abs(posed_arr - t), kind="stable")[:k]
-            for p in posed_arr[order]:
-                if not db.exists_matches(ids[t], ids[int(p)]):
-                    pairs.append((names[t], names[int(p)]))
+    for t in targets:
+        order = np.argsort(np.abs(posed_arr - t), kind="stable")[:k]
+        pairs.extend((names[t], names[int(p)]) for p in posed_arr[order])
     return pairs
 
 
@@ -1126,8 +1240,10 @@ def localize_unregistered(
     """Pose the frames the mapper left without a pose.
 
     In each of ``conf.loc_rounds`` rounds, every unposed frame is matched to its
-    ``conf.loc_neighbors`` nearest posed frames (pairs not matched yet) and localised
-    (:func:`localize_images`); frames posed in a round serve as references in the next.
+    ``conf.loc_neighbors`` nearest posed frames (again, with guided matching, when
+    ``conf.loc_guided_matching``; pairs of an earlier round are not matched again) and localised
+    (:func:`localize_images`); the points triangulated for a localised frame join the map,
+    and frames posed in a round serve as references in the next.
 
     Returns:
         ``(poses, report)``: the new poses (source ``"localized"``) and counts per round.
@@ -1137,15 +1253,22 @@ def localize_unregistered(
     images = frame_images(db_path)
     ids = {fn: image_id for fn, (image_id, _) in images.items()}
     names = {fn: name for fn, (_, name) in images.items()}
-    records = _records(poses)
+    id_to_frame = {v: k for k, v in ids.items()}
     report: dict[str, Any] = {"rounds": []}
     current = poses
+    matched: set[tuple[str, str]] = set()
     for r in range(conf.loc_rounds):
         targets = [int(fn) for fn in current.frame_numbers[~current.posed] if int(fn) in ids]
-        if not targets or not records:
+        posed = [int(fn) for fn in current.frame_numbers[current.posed]]
+        if not targets or not posed:
             break
-        pairs = _neighbour_pairs(targets, list(records), names, conf.loc_neighbors, db_path)
-        match_pairs(db_path, pairs, conf)
+        pairs = [
+            p
+            for p in _neighbour_pairs(targets, posed, names, conf.loc_neighbors)
+            if p not in matched
+        ]
+        match_pairs(db_path, pairs, conf, guided=conf.loc_guided_matching)
+        matched.update(pairs)
         found = localize_images(
             db_path,
             [ids[t] for t in targets],
@@ -1155,24 +1278,45 @@ def localize_unregistered(
             conf,
             desc=f"localising (round {r + 1})",
         )
-        id_to_frame = {v: k for k, v in ids.items()}
+        records = _records(current)
+        points, point_model = [current.points3d], [current.point_model_id]
+        n_points, n_new = len(current.points3d), 0
         for image_id, loc in found.items():
+            new = loc.point_ids < 0
+            point_ids = loc.point_ids.copy()
+            point_ids[new] = n_points + np.arange(int(new.sum()))
+            n_points += int(new.sum())
+            n_new += int(new.sum())
+            points.append(loc.points[new])
+            point_model.append(np.full(int(new.sum()), loc.model_id, dtype=np.int64))
             records[id_to_frame[image_id]] = _Posed(
                 loc.T_world_cam,
                 "localized",
                 loc.model_id,
                 loc.keypoints,
                 loc.pixels,
-                loc.point_ids,
+                point_ids,
                 loc.inlier_ratio,
             )
+        current = _with_records(
+            dataclasses.replace(
+                current,
+                points3d=np.concatenate(points),
+                point_model_id=np.concatenate(point_model),
+            ),
+            records,
+        )
         report["rounds"].append(
-            {"targets": len(targets), "new_pairs": len(pairs), "localized": len(found)}
+            {
+                "targets": len(targets),
+                "new_pairs": len(pairs),
+                "localized": len(found),
+                "new_points": n_new,
+            }
         )
         log.info(
             "localisation round %d: %d of %d unposed frames posed", r + 1, len(found), len(targets)
         )
-        current = _with_records(current, records)
         if not found:
             break
     return current, report
@@ -1184,17 +1328,18 @@ def localize_unregistered(
 class StepLog:
     """The steps done in a work folder, for resuming (``state.json``).
 
+    Each step is recorded with the fingerprint of the settings it used; a step recorded with
+    other settings, or not recorded (an interrupted run), counts as not done.
+
     Args:
         folder: the work folder.
-        key: fingerprint of the settings and inputs; a folder made with another key is
-            emptied.
-        keep: names inside the folder that are not this log's to remove.
+        key: fingerprint of the inputs and settings every step depends on; a folder made
+            with another key is emptied.
     """
 
-    def __init__(self, folder: Path, key: str, keep: Sequence[str] = ()) -> None:
+    def __init__(self, folder: Path, key: str) -> None:
         self.folder = folder
         self.path = folder / "state.json"
-        self.key = key
         state: Any = None
         if self.path.is_file():
             try:
@@ -1205,8 +1350,6 @@ class StepLog:
             if folder.exists():
                 log.info("%s: settings changed or no state, starting afresh", folder)
                 for p in folder.iterdir():
-                    if p.name in keep:
-                        continue
                     if p.is_dir() and not p.is_symlink():
                         shutil.rmtree(p)
                     else:
@@ -1215,36 +1358,64 @@ class StepLog:
         folder.mkdir(parents=True, exist_ok=True)
         self.state = state
 
-    def done(self, step: str) -> bool:
-        return step in self.state["done"]
+    def done(self, step: str, key: str = "") -> bool:
+        """Whether ``step`` was completed with settings ``key``."""
+        entry = self.state["done"].get(step)
+        return isinstance(entry, dict) and entry.get("key") == key
 
     def seconds(self, step: str) -> float:
-        return float(self.state["done"].get(step, 0.0))
+        """How long ``step`` took when it was done (0 if not done)."""
+        entry = self.state["done"].get(step)
+        return float(entry.get("seconds", 0.0)) if isinstance(entry, dict) else 0.0
 
-    def mark(self, step: str, seconds: float) -> None:
-        self.state["done"][step] = float(seconds)
+    def mark(self, step: str, seconds: float, key: str = "") -> None:
+        """Record ``step`` as done with settings ``key`` (written at once)."""
+        self.state["done"][step] = {"seconds": float(seconds), "key": key}
         write_json(self.path, self.state)
 
     def forget(self, *steps: str) -> None:
+        """Record ``steps`` as not done."""
         for step in steps:
             self.state["done"].pop(step, None)
         write_json(self.path, self.state)
 
 
-def _prepare_database(steps: StepLog, db_path: Path) -> None:
+_FEATURE_SETTINGS = ("camera_model", "initial_focal_factor", "max_image_size", "max_num_features")
+_MAPPING_SETTINGS = (
+    "overlap",
+    "quadratic_overlap",
+    "vocab_tree_path",
+    "loop_detection_period",
+    "two_view_min_inliers",
+    "guided_matching",
+    "mapper",
+    "abs_pose_min_num_inliers",
+    "init_min_tri_angle",
+    "abs_pose_min_inlier_ratio",
+    "ba_global_max_num_iterations",
+    "min_model_size",
+    "seed",
+)
+
+
+def _prepare_database(steps: StepLog, db_path: Path, mapping_key: str) -> None:
     """Drop what an interrupted or corrupted run left: the database when its features are
-    not complete or SQLite cannot read it, its matches when matching was not complete."""
+    not complete or SQLite cannot read it, its matches when matching was not completed with
+    the current settings (matching and mapping are redone together, so a model never depends
+    on the pairs that localisation or registration matched later)."""
     if db_path.exists() and (not steps.done("features") or not database_readable(db_path)):
         log.warning("%s: incomplete or unreadable database, rebuilding it", db_path)
         db_path.unlink()
         for suffix in ("-journal", "-wal", "-shm"):
             Path(str(db_path) + suffix).unlink(missing_ok=True)
         steps.forget("features", "matching", "mapping")
-    elif db_path.exists() and not steps.done("matching"):
+    elif db_path.exists() and not (
+        steps.done("matching", mapping_key) and steps.done("mapping", mapping_key)
+    ):
         with open_database(db_path) as db:
             db.clear_matches()
             db.clear_two_view_geometries()
-        steps.forget("mapping")
+        steps.forget("matching", "mapping")
 
 
 def reconstruct(
@@ -1273,17 +1444,19 @@ def reconstruct(
     if not items:
         raise SfMFailure("the clip has no frames")
     frame_numbers = np.array(sorted(int(fn) for fn, _ in frames), dtype=np.int64)
+    settings = dataclasses.asdict(conf)
     key = settings_hash(
-        {k: v for k, v in dataclasses.asdict(conf).items() if not k.startswith(("reg_", "calib_"))},
+        {k: settings[k] for k in _FEATURE_SETTINGS},
         None if camera is None else camera.to_dict(),
         [(name, str(p)) for name, p in items],
     )
+    mapping_key = settings_hash({k: settings[k] for k in _MAPPING_SETTINGS})
     steps = StepLog(work_dir, key)
     image_dir = work_dir / "images"
     db_path = work_dir / "database.db"
     models_dir = work_dir / "models"
     names = link_images(items, image_dir)
-    _prepare_database(steps, db_path)
+    _prepare_database(steps, db_path, mapping_key)
     timings: dict[str, float] = {}
 
     if not steps.done("features"):
@@ -1307,15 +1480,15 @@ def reconstruct(
         )
         steps.mark("features", time.perf_counter() - t)
     timings["features"] = steps.seconds("features")
-    if not steps.done("matching"):
+    if not steps.done("matching", mapping_key):
         t = time.perf_counter()
         match_sequential(db_path, conf)
-        steps.mark("matching", time.perf_counter() - t)
+        steps.mark("matching", time.perf_counter() - t, mapping_key)
     timings["matching"] = steps.seconds("matching")
-    if not steps.done("mapping"):
+    if not steps.done("mapping", mapping_key):
         t = time.perf_counter()
         run_mapping(db_path, image_dir, names, models_dir, conf, refine_intrinsics=camera is None)
-        steps.mark("mapping", time.perf_counter() - t)
+        steps.mark("mapping", time.perf_counter() - t, mapping_key)
     timings["mapping"] = steps.seconds("mapping")
 
     models = load_models(models_dir)
@@ -1350,4 +1523,6 @@ def reconstruct(
         t = time.perf_counter()
         poses, report["localization"] = localize_unregistered(poses, db_path, conf)
         timings["localization"] = time.perf_counter() - t
-    return dataclasses.replace(poses, timings=timings, report=report, settings_hash=key)
+    return dataclasses.replace(
+        poses, timings=timings, report=report, settings_hash=settings_hash(key, mapping_key)
+    )

@@ -1,0 +1,292 @@
+"""Unit tests of the SfM stage's pieces that need no reconstruction: the result type, pose
+estimation from 2D-3D correspondences, correspondences through database matches, resuming."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pycolmap
+import pytest
+
+from egoloc.errors import InputError
+from egoloc.geometry.camera import Camera
+from egoloc.geometry.pose import Sim3, look_at, rotation_angle_deg
+from egoloc.geometry.sfm import (
+    ClipPoses,
+    Reference,
+    SfMConfig,
+    StepLog,
+    _assemble,
+    _Posed,
+    correspondences_2d3d,
+    database_readable,
+    estimate_pose,
+    frame_image_ids,
+    frame_items,
+    initial_camera,
+    link_images,
+    open_database,
+    pair_matches,
+    triangulated_correspondences,
+)
+
+FISHEYE = Camera.radial_fisheye(160.0, 160.0, 120.0, 0.05, -0.01, 320, 240)
+
+
+def _two_frame_poses() -> ClipPoses:
+    """Frames 3, 5, 9; 3 and 9 posed (model 0 and 1), 5 not; four points."""
+    T3 = look_at([0.0, 0.0, 1.5], [1.0, 0.0, 1.5])
+    T9 = look_at([0.5, 0.2, 1.5], [1.0, 1.0, 1.2])
+    posed = {
+        3: _Posed(
+            T3,
+            "mapper",
+            0,
+            np.array([4, 7]),
+            np.array([[10.5, 20.5], [30.5, 40.5]]),
+            np.array([0, 1]),
+        ),
+        9: _Posed(T9, "localized", 1, np.array([2]), np.array([[50.0, 60.0]]), np.array([3]), 0.5),
+    }
+    points = np.arange(12, dtype=float).reshape(4, 3)
+    return _assemble(np.array([9, 3, 5]), posed, points, np.array([0, 0, 1, 1]), FISHEYE)
+
+
+def test_clip_poses_accessors() -> None:
+    poses = _two_frame_poses()
+    assert poses.frame_numbers.tolist() == [3, 5, 9]
+    assert poses.source.tolist() == ["mapper", "none", "localized"]
+    assert poses.pose(5) is None
+    np.testing.assert_allclose(poses.pose(3), look_at([0.0, 0.0, 1.5], [1.0, 0.0, 1.5]))
+    assert np.isnan(poses.T_world_cam[1]).all()
+    pixels, ids = poses.observations(3)
+    np.testing.assert_array_equal(pixels, [[10.5, 20.5], [30.5, 40.5]])
+    np.testing.assert_array_equal(ids, [0, 1])
+    assert poses.observations(5)[0].shape == (0, 2)
+    assert poses.num_inliers.tolist() == [2, 0, 1]
+    assert np.isnan(poses.inlier_ratio[0]) and poses.inlier_ratio[2] == 0.5
+    assert poses.model_id.tolist() == [0, -1, 1]
+    with pytest.raises(KeyError):
+        poses.pose(4)
+    s = poses.summary()
+    assert (s["mapper"], s["localized"], s["none"], s["models"]) == (1, 1, 1, 2)
+    assert not poses.registered and poses.units == "reconstruction"
+
+
+def test_unpose_drops_pose_and_observations() -> None:
+    poses = _two_frame_poses().unpose(np.array([True, False, False]))
+    assert poses.source.tolist() == ["none", "none", "localized"]
+    assert poses.observations(3)[1].shape == (0,)
+    np.testing.assert_array_equal(poses.observations(9)[1], [3])
+    assert poses.num_inliers.tolist() == [0, 0, 1]
+    assert len(poses.points3d) == 4  # points are kept
+
+
+def test_save_load_round_trip(tmp_path) -> None:
+    poses = _two_frame_poses()
+    poses.sim3 = Sim3(2.0, np.eye(3), np.array([1.0, 2.0, 3.0]))
+    poses.sim3_residual = 0.05
+    poses.units = "metres"
+    poses.timings = {"mapping": 1.5}
+    poses.report = {"models": [{"model": 0}]}
+    poses.settings_hash = "abc"
+    poses.save(tmp_path)
+    back = ClipPoses.load(tmp_path)
+    for name in (
+        "frame_numbers",
+        "source",
+        "num_inliers",
+        "model_id",
+        "obs_offsets",
+        "obs_point_ids",
+        "obs_keypoints",
+        "point_model_id",
+    ):
+        np.testing.assert_array_equal(getattr(back, name), getattr(poses, name), err_msg=name)
+    np.testing.assert_array_equal(back.T_world_cam, poses.T_world_cam)
+    np.testing.assert_array_equal(back.points3d, poses.points3d)
+    np.testing.assert_array_equal(back.inlier_ratio, poses.inlier_ratio)
+    assert back.camera == FISHEYE and back.sim3 == poses.sim3 and back.registered
+    assert (back.sim3_residual, back.units, back.timings, back.report, back.settings_hash) == (
+        0.05,
+        "metres",
+        {"mapping": 1.5},
+        {"models": [{"model": 0}]},
+        "abc",
+    )
+
+
+def test_load_refuses_mismatched_or_missing_files(tmp_path) -> None:
+    poses = _two_frame_poses()
+    poses.save(tmp_path / "a")
+    poses.save(tmp_path / "b")
+    (tmp_path / "a" / "poses.npz").replace(tmp_path / "b" / "poses.npz")
+    with pytest.raises(InputError, match="content_id"):
+        ClipPoses.load(tmp_path / "b")
+    with pytest.raises(InputError, match="poses.npz"):
+        ClipPoses.load(tmp_path / "a")
+    meta = json.loads((tmp_path / "b" / "poses.json").read_text())
+    meta["format"] = "other"
+    (tmp_path / "b" / "poses.json").write_text(json.dumps(meta))
+    with pytest.raises(InputError, match="format"):
+        ClipPoses.load(tmp_path / "b")
+
+
+def test_unposed_result() -> None:
+    poses = ClipPoses.unposed([4, 2, 2, 7], failure="no model")
+    assert poses.frame_numbers.tolist() == [2, 4, 7]
+    assert not poses.posed.any() and poses.failure == "no model"
+    assert poses.summary()["posed_fraction"] == 0.0
+
+
+def _scene_points(rng: np.random.Generator, n: int) -> np.ndarray:
+    return rng.uniform([2.0, -2.0, 0.0], [4.0, 2.0, 3.0], size=(n, 3))
+
+
+@pytest.mark.parametrize("outlier_fraction", [0.0, 0.4])
+def test_estimate_pose_recovers_a_fisheye_camera(outlier_fraction: float) -> None:
+    rng = np.random.default_rng(1)
+    T = look_at([0.2, 0.1, 1.4], [3.0, 0.3, 1.2])
+    points = _scene_points(rng, 200)
+    cam_pts = (points - T[:3, 3]) @ T[:3, :3]
+    pixels = FISHEYE.project(cam_pts)
+    inside = np.all((pixels > 0) & (pixels < [320, 240]), axis=1)
+    pixels, points = pixels[inside], points[inside]
+    bad = rng.random(len(pixels)) < outlier_fraction
+    pixels[bad] = rng.uniform([0, 0], [320, 240], size=(int(bad.sum()), 2))
+    T_est, mask, used = estimate_pose(pixels, points, FISHEYE, SfMConfig())
+    assert used == FISHEYE
+    np.testing.assert_allclose(T_est[:3, 3], T[:3, 3], atol=1e-6)
+    assert rotation_angle_deg(T_est[:3, :3], T[:3, :3]) < 1e-5
+    assert not np.any(
+        mask
+        & bad
+        & (np.linalg.norm(pixels - FISHEYE.project((points - T[:3, 3]) @ T[:3, :3]), axis=1) > 8)
+    )
+    assert mask[~bad].mean() > 0.99
+
+
+def test_estimate_pose_estimates_the_focal_length() -> None:
+    rng = np.random.default_rng(2)
+    truth = Camera("SIMPLE_PINHOLE", 320, 240, np.array([210.0, 160.0, 120.0]))
+    guess = Camera("SIMPLE_PINHOLE", 320, 240, np.array([320.0, 160.0, 120.0]))
+    T = look_at([0.0, 0.0, 1.5], [3.0, 0.0, 1.5])
+    points = _scene_points(rng, 150)
+    pixels = truth.project((points - T[:3, 3]) @ T[:3, :3])
+    inside = np.all((pixels > 0) & (pixels < [320, 240]), axis=1)
+    T_est, _, used = estimate_pose(
+        pixels[inside], points[inside], guess, SfMConfig(), estimate_focal=True
+    )
+    assert used.params[0] == pytest.approx(210.0, rel=1e-4)
+    np.testing.assert_allclose(T_est[:3, 3], T[:3, 3], atol=1e-4)
+
+
+def test_estimate_pose_needs_four_points() -> None:
+    assert estimate_pose(np.zeros((3, 2)), np.zeros((3, 3)), FISHEYE, SfMConfig()) is None
+
+
+def _database(tmp_path):
+    path = tmp_path / "database.db"
+    with open_database(path) as db:
+        cam = db.write_camera(FISHEYE.to_colmap())
+        a = db.write_image(pycolmap.Image(name="frames/000010.jpg", camera_id=cam))
+        b = db.write_image(pycolmap.Image(name="frames/000011.jpg", camera_id=cam))
+        c = db.write_image(pycolmap.Image(name="renderings/r.jpg", camera_id=cam))
+        for image_id in (a, b, c):
+            db.write_keypoints(image_id, np.arange(40, dtype=np.float32).reshape(20, 2))
+        db.write_matches(a, b, np.array([[0, 5], [1, 6], [2, 7], [3, 19]], dtype=np.uint32))
+    return path, a, b, c
+
+
+def test_correspondences_through_raw_and_verified_matches(tmp_path) -> None:
+    path, a, b, _ = _database(tmp_path)
+    refs = {b: Reference(np.eye(4), np.array([5, 6, 19]), np.array([100, 101, 102]))}
+    with open_database(path) as db:
+        raw = pair_matches(db, a, b)
+        assert raw.tolist() == [[0, 5], [1, 6], [2, 7], [3, 19]]
+        assert pair_matches(db, b, a).tolist() == [[5, 0], [6, 1], [7, 2], [19, 3]]
+        kp, pid = correspondences_2d3d({b: raw}, refs)
+        assert kp.tolist() == [0, 1, 3] and pid.tolist() == [100, 101, 102]
+        geometry = pycolmap.TwoViewGeometry()
+        geometry.config = pycolmap.TwoViewGeometryConfiguration.CALIBRATED
+        geometry.inlier_matches = np.array([[1, 6]], dtype=np.uint32)
+        db.write_two_view_geometry(a, b, geometry)
+        kp, pid = correspondences_2d3d({b: pair_matches(db, a, b)}, refs)
+        assert kp.tolist() == [1] and pid.tolist() == [101]
+        assert pair_matches(db, a, 3).shape == (0, 2)
+    assert frame_image_ids(path) == {10: a, 11: b}
+
+
+def test_triangulated_correspondences_recover_points_seen_by_two_references() -> None:
+    rng = np.random.default_rng(3)
+    points = _scene_points(rng, 30)
+    T1 = look_at([0.0, -0.3, 1.5], [3.0, 0.0, 1.5])
+    T2 = look_at([0.0, 0.3, 1.5], [3.0, 0.0, 1.5])
+    px1 = FISHEYE.project((points - T1[:3, 3]) @ T1[:3, :3])
+    px2 = FISHEYE.project((points - T2[:3, 3]) @ T2[:3, :3])
+    refs = {
+        1: Reference(T1, np.zeros(0, int), np.zeros(0, int)),
+        2: Reference(T2, np.zeros(0, int), np.zeros(0, int)),
+    }
+    keypoints = {1: px1, 2: px2[::-1].copy()}  # reference 2 lists its keypoints in reverse
+    n = len(points)
+    # the image's keypoint k is point k; keypoint 0 is matched in one reference only, keypoint
+    # 1 already has a correspondence, keypoint 2 is matched to a wrong keypoint in reference 2
+    m1 = np.stack([np.arange(n), np.arange(n)], axis=1)
+    m2 = np.stack([np.arange(1, n), n - 1 - np.arange(1, n)], axis=1)
+    m2[1, 1] = n - 1 - 20
+    kp, xyz = triangulated_correspondences(
+        {1: m1, 2: m2}, refs, keypoints, np.array([1]), FISHEYE, SfMConfig()
+    )
+    assert kp.tolist() == list(range(3, n))
+    np.testing.assert_allclose(xyz, points[3:], atol=1e-6)
+
+
+def test_database_readable(tmp_path) -> None:
+    path, *_ = _database(tmp_path)
+    assert database_readable(path)
+    garbage = tmp_path / "garbage.db"
+    garbage.write_bytes(b"SQLite format 3\x00" + bytes(range(256)) * 8)
+    assert not database_readable(garbage)
+    assert not database_readable(tmp_path / "missing.db")
+
+
+def test_step_log_resumes_and_restarts(tmp_path) -> None:
+    folder = tmp_path / "sfm"
+    steps = StepLog(folder, "k1")
+    (folder / "database.db").write_text("x")
+    steps.mark("features", 2.5)
+    steps.mark("matching", 1.0, key="m1")
+    again = StepLog(folder, "k1")
+    assert again.done("features") and again.seconds("features") == 2.5
+    assert again.done("matching", "m1") and not again.done("matching", "m2")
+    assert not again.done("mapping") and again.seconds("mapping") == 0.0
+    again.forget("matching")
+    assert not StepLog(folder, "k1").done("matching", "m1")
+    assert (folder / "database.db").exists()
+    changed = StepLog(folder, "k2")
+    assert not changed.done("features") and not (folder / "database.db").exists()
+
+
+def test_frame_items_and_links(tmp_path) -> None:
+    (tmp_path / "a.PNG").write_bytes(b"x")
+    items = frame_items([(7, tmp_path / "a.PNG")])
+    assert items == [("frames/000007.png", tmp_path / "a.PNG")]
+    with pytest.raises(InputError, match="frame_number"):
+        frame_items([(7, tmp_path / "a.PNG"), (7, tmp_path / "a.PNG")])
+    names = link_images(items, tmp_path / "images")
+    assert names == ["frames/000007.png"]
+    assert (tmp_path / "images" / "frames" / "000007.png").read_bytes() == b"x"
+    with pytest.raises(InputError, match="missing.jpg"):
+        link_images([("frames/000001.jpg", tmp_path / "missing.jpg")], tmp_path / "images")
+
+
+def test_config_validation_and_initial_camera() -> None:
+    with pytest.raises(InputError, match="mapper"):
+        SfMConfig(mapper="other")
+    with pytest.raises(InputError, match="reg_min_renderings"):
+        SfMConfig(reg_min_renderings=2)
+    cam = initial_camera(SfMConfig(initial_focal_factor=0.5), 640, 480)
+    assert cam.model == "RADIAL_FISHEYE"
+    np.testing.assert_allclose(cam.params, [320.0, 320.0, 240.0, 0.0, 0.0])
