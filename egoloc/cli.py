@@ -27,6 +27,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "train-detector": ("egoloc.models.detector_train", "train the synthetic world detector"),
     "export-model": ("egoloc.models.module", "slim a Siamese checkpoint for inference or shipping"),
     "retrieve": ("egoloc.retrieval.retrieve", "VQ2D retrieval: score clips, pick response frames"),
+    "ablate": ("egoloc.ablation", "the paper's ablation tables on a dataset with ground truth"),
     "locate": ("egoloc.locate", "where did I last see this object? (your video + a photo)"),
 }
 
