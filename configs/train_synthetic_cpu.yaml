@@ -21,6 +21,7 @@ trainer:
         save_last: true
         filename: "step{step}-top1{val/top1_accuracy:.3f}"
         auto_insert_metric_name: false
+    - class_path: lightning.pytorch.callbacks.Timer  # its train time goes into the export
     - class_path: lightning.pytorch.callbacks.LearningRateMonitor
       init_args:
         logging_interval: step

@@ -188,7 +188,8 @@ def train_detector(
         loss.backward()
         opt.step()
         sched.step()
-        smooth = float(loss) if smooth is None else 0.95 * smooth + 0.05 * float(loss)
+        value = float(loss.detach())
+        smooth = value if smooth is None else 0.95 * smooth + 0.05 * value
         bar.set_postfix(loss=f"{smooth:.3f}")
     figures = {"train_seconds": time.perf_counter() - start, "final_loss": float(smooth or 0.0)}
     if val:

@@ -182,7 +182,8 @@ class SiameseModule(LightningModule):
         self.head = SiameseHead(self.head_config)
         self.init_from = init_from
         if init_from is not None:
-            self.head.load_state_dict(_head_state(Path(init_from), self.head))
+            path = Path(init_from)
+            self.head.load_state_dict(_head_weights(path, _read_model_file(path), self.head))
             log.info("head initialised from %s", init_from)
         self._eval_scores: list[Tensor] = []
         self._eval_labels: list[Tensor] = []
@@ -367,9 +368,8 @@ def _read_model_file(path: Path) -> dict[str, Any]:
     return data
 
 
-def _head_state(path: Path, head: SiameseHead) -> dict[str, Tensor]:
+def _head_weights(path: Path, data: dict[str, Any], head: SiameseHead) -> dict[str, Tensor]:
     """The head weights of a checkpoint, as float32, checked against ``head``'s shape."""
-    data = _read_model_file(path)
     state = {
         k[len("head.") :]: v.float() for k, v in data["state_dict"].items() if k.startswith("head.")
     }
@@ -415,10 +415,9 @@ class RetrievalModel(nn.Module):
         return torch.sigmoid(self.head.logits(query_emb, self.head.embed(prop_feats)))
 
 
-def load_retrieval_model(
-    checkpoint: str | os.PathLike[str] = DEFAULT_CHECKPOINT, device: str | torch.device = "cpu"
-) -> RetrievalModel:
-    """Build the :class:`RetrievalModel` of a Lightning or exported checkpoint.
+def module_from_checkpoint(checkpoint: str | os.PathLike[str]) -> SiameseModule:
+    """A :class:`SiameseModule` with the settings and head weights of a Lightning or exported
+    checkpoint; the detector is rebuilt from its settings and must be the one it was trained on.
 
     Raises:
         InputError: the file is missing or not a model checkpoint, its head does not match its
@@ -427,21 +426,30 @@ def load_retrieval_model(
     path = Path(checkpoint)
     data = _read_model_file(path)
     hp = data["hyper_parameters"]
-    detector_config = _as(DetectorConfig, hp.get("detector"))
-    head = SiameseHead(_as(HeadConfig, hp.get("head")))
-    _check_head_matches(detector_config, head.config)
-    head.load_state_dict(_head_state(path, head))
-    detector = FrozenDetector(detector_config)
+    module = SiameseModule(
+        **{k: hp.get(k) for k in ("detector", "head", "crop", "loss", "optim")},
+        seed=int(hp.get("seed", 0)),
+    )
     saved = data.get("egoloc", {}).get("detector_fingerprint")
-    if saved is not None and saved != detector.fingerprint:
+    if saved is not None and saved != module.detector.fingerprint:
         raise InputError(
             path,
             "egoloc.detector_fingerprint",
-            f"the fingerprint of the detector weights {detector_config.weights!r} "
-            f"({detector.fingerprint[:12]}): the head was trained on another detector",
+            f"the fingerprint of the detector weights {module.detector_config.weights!r} "
+            f"({module.detector.fingerprint[:12]}): the head was trained on another detector",
             saved[:12],
         )
-    return RetrievalModel(detector, head, _as(CropConfig, hp.get("crop"))).to(device).eval()
+    module.head.load_state_dict(_head_weights(path, data, module.head))
+    return module
+
+
+def load_retrieval_model(
+    checkpoint: str | os.PathLike[str] = DEFAULT_CHECKPOINT, device: str | torch.device = "cpu"
+) -> RetrievalModel:
+    """Build the :class:`RetrievalModel` of a Lightning or exported checkpoint (by default
+    the shipped synthetic model); errors as :func:`module_from_checkpoint`."""
+    module = module_from_checkpoint(checkpoint)
+    return RetrievalModel(module.detector, module.head, module.crop).to(device).eval()
 
 
 def export_checkpoint(
@@ -469,15 +477,14 @@ def export_checkpoint(
         for k, v in data["state_dict"].items()
         if k.startswith("head.")
     }
+    extra = dict(data.get("egoloc", {}))
+    for name, cb in (data.get("callbacks") or {}).items():
+        if name.startswith("Timer") and isinstance(cb, dict):  # Lightning's Timer callback
+            extra["head_train_seconds"] = cb.get("time_elapsed", {}).get("train")
     out = Path(dst)
     with atomic_path(out) as tmp:
         torch.save(
-            {
-                "format": EXPORT_FORMAT,
-                "hyper_parameters": hp,
-                "state_dict": state,
-                "egoloc": data.get("egoloc", {}),
-            },
+            {"format": EXPORT_FORMAT, "hyper_parameters": hp, "state_dict": state, "egoloc": extra},
             tmp,
         )
     load_retrieval_model(out)  # the export must load, with the detector it names

@@ -1,0 +1,154 @@
+"""Benchmark of the Siamese training and of the trained synthetic model.
+
+    python benchmarks/training.py --seed S --json OUT [--checkpoint CKPT]
+
+1. Makes validation scenes from seed S (a synthetic world the shipped model never saw: it was
+   trained on seed 1000; S = 1000 is refused) and evaluates the model on every response-track
+   frame: ``proposal_recall`` (some of the K proposals has IoU >= 0.5 with the object),
+   ``top1_accuracy`` (the best-scored proposal has), ``ap`` (all query/proposal pairs).
+   Goals: recall >= 0.90, top-1 >= 0.70.
+2. Measures head-training throughput (samples/s, optimiser steps included) on those scenes'
+   samples with the model's settings, once reading the feature cache and once running the
+   frozen detector in every step, and the time and size of filling the cache.
+3. Reports the recorded training times of the shipped detector and head.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import platform
+import sys
+import time
+from pathlib import Path
+
+import torch
+from lightning import Trainer
+
+from egoloc.data.synthetic.export import WorldSettings, generate_world
+from egoloc.data.vq2d import VQ2DDataModule
+from egoloc.models.detector import read_checkpoint, resolve_weights
+from egoloc.models.module import DEFAULT_CHECKPOINT, SiameseModule, module_from_checkpoint
+from egoloc.utils.io import write_json
+
+TRAINING_SEED = 1000  # the seed of the shipped model's training world (egoloc/assets/README.md)
+GOALS = {"proposal_recall": 0.90, "top1_accuracy": 0.70}
+
+
+def throughput(module: SiameseModule, dm: VQ2DDataModule, steps: int) -> float:
+    """Samples per second of head training steps (forward, backward, SGD step), after one
+    warm-up step."""
+    loader = dm.train_dataloader()
+    opt = module.configure_optimizers()["optimizer"]
+    module.head.train()
+    seen, start, done = 0, 0.0, 0
+    while done <= steps:
+        for batch in loader:
+            if batch is None:
+                continue
+            loss, _ = module.compute_loss(batch, done)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            if done == 0:
+                start = time.perf_counter()
+            else:
+                seen += len(batch["gt_box"])
+            done += 1
+            if done > steps:
+                break
+    return seen / (time.perf_counter() - start)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seed", type=int, required=True, help="seed of the validation scenes")
+    parser.add_argument("--json", required=True, help="output JSON")
+    parser.add_argument("--checkpoint", default=str(DEFAULT_CHECKPOINT))
+    parser.add_argument("--work", default="benchmarks/work/training", help="data folder")
+    parser.add_argument("--scenes", type=int, default=3)
+    parser.add_argument("--frames", type=int, default=150)
+    parser.add_argument("--steps", type=int, default=20, help="timed steps per throughput run")
+    parser.add_argument("--threads", type=int, default=2)
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING)
+    if args.seed == TRAINING_SEED:
+        parser.error(f"seed {TRAINING_SEED} made the training scenes; pick another")
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(args.seed)
+
+    world = Path(args.work) / f"val_seed{args.seed}"
+    settings = WorldSettings(
+        scenes=args.scenes,
+        clips_per_scene=1,
+        frames=args.frames,
+        queries_per_clip=8,
+        difficulty="medium",
+        renderings_per_scan=0,
+    )
+    generate_world(world, args.seed, settings)
+
+    module = module_from_checkpoint(args.checkpoint)
+    batch = 16
+    dm = VQ2DDataModule(val=[str(world)], batch_size=batch, cache="none")
+    trainer = Trainer(
+        accelerator="cpu", logger=False, enable_checkpointing=False, enable_model_summary=False
+    )
+    metrics = trainer.validate(module, datamodule=dm, verbose=False)[0]
+    n_val = len(dm.datasets["val"])
+
+    timing: dict[str, float] = {}
+    for cache in ("none", "memory"):
+        dm = VQ2DDataModule(
+            train=[str(world)], batch_size=batch, cache=cache, cache_dtype="float16"
+        )
+        dm.setup("fit")
+        start = time.perf_counter()
+        dm.attach(
+            module.crop.context,
+            module.crop.size,
+            module.detector,
+            module.loss_config.proposals_per_sample,
+        )
+        if cache == "memory":
+            timing["cache_fill_s"] = time.perf_counter() - start
+            timing["cache_mb"] = dm.datasets["train"].cache.nbytes() / 1e6
+            timing["cache_samples"] = len(dm.datasets["train"])
+        key = "samples_per_s_cached" if cache == "memory" else "samples_per_s_uncached"
+        timing[key] = throughput(module, dm, args.steps)
+
+    recorded: dict[str, float | None] = {}
+    det_path = resolve_weights(module.detector_config.weights)
+    if det_path is not None:
+        det, _ = read_checkpoint(det_path)
+        recorded["detector_train_seconds"] = det.get("figures", {}).get("train_seconds")
+    ckpt, _ = read_checkpoint(Path(args.checkpoint))
+    recorded["head_train_seconds"] = ckpt.get("egoloc", {}).get("head_train_seconds")
+
+    result = {
+        "seed": args.seed,
+        "checkpoint": str(args.checkpoint),
+        "machine": f"{platform.machine()} CPU, torch threads {args.threads}",
+        "val_world": {"scenes": args.scenes, "frames_per_clip": args.frames, "samples": n_val},
+        "proposal_recall": metrics["val/proposal_recall"],
+        "top1_accuracy": metrics["val/top1_accuracy"],
+        "ap": metrics["val/ap"],
+        **timing,
+        "batch_size": batch,
+        **recorded,
+        "goals": GOALS,
+        "goals_met": all(
+            (metrics["val/proposal_recall"], metrics["val/top1_accuracy"])[i] >= g
+            for i, g in enumerate(GOALS.values())
+        ),
+    }
+    write_json(args.json, result)
+    width = max(map(len, result))
+    for k, v in result.items():
+        shown = f"{v:.4g}" if isinstance(v, float) else v
+        print(f"{k:<{width}}  {shown}")
+    return 0 if result["goals_met"] else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
