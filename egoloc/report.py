@@ -278,15 +278,15 @@ def draw_box(
     return out
 
 
-def fit_image(image: np.ndarray, max_side: int) -> np.ndarray:
-    """An RGB image ``(H, W, 3)`` shrunk so that its longer side is at most ``max_side``."""
+def fit_image(image: np.ndarray, max_side: int, enlarge: bool = False) -> np.ndarray:
+    """An RGB image ``(H, W, 3)`` shrunk so that its longer side is at most ``max_side``
+    (with ``enlarge``, a smaller image is also scaled up to it, e.g. a tiny crop for display)."""
     h, w = image.shape[:2]
-    if max(h, w) <= max_side:
+    if max(h, w) == max_side or (max(h, w) < max_side and not enlarge):
         return image
     s = max_side / max(h, w)
-    return cv2.resize(
-        image, (max(1, round(w * s)), max(1, round(h * s))), interpolation=cv2.INTER_AREA
-    )
+    size = (max(1, round(w * s)), max(1, round(h * s)))
+    return cv2.resize(image, size, interpolation=cv2.INTER_AREA if s < 1 else cv2.INTER_CUBIC)
 
 
 def save_image(path: str | os.PathLike[str], image: np.ndarray, quality: int = 90) -> Path:

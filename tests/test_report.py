@@ -143,6 +143,7 @@ def test_fit_and_save_image(tmp_path):
     image = np.full((100, 300, 3), 200, np.uint8)
     small = fit_image(image, 150)
     assert small.shape == (50, 150, 3) and fit_image(image, 400) is image
+    assert fit_image(small, 300, enlarge=True).shape == (100, 300, 3)
     path = save_image(tmp_path / "a.png", small)
     import cv2
 
