@@ -1,0 +1,221 @@
+"""From a query's selected response frames to a VQ3D prediction (the paper's Sec. 3.3-3.4).
+
+Each selected response frame with a camera pose and an object depth gives one 3D point: the
+centre of its top-1 box back-projected through the real camera model at that depth
+(:func:`egoloc.geometry.localize.backproject`). The points are fused into one world point
+(:func:`egoloc.geometry.aggregate.aggregate`: ``last``, ``mean``, ``nms`` or score-``weighted``),
+or, with ``method="triangulate"``, the box centres of the posed response frames are
+triangulated instead (no depth at all). The world point is then expressed in the query
+frame's camera coordinates.
+
+Only poses of one reconstruction are mixed: a response frame posed in a different model than
+the query frame (different world frames unless registered) is not used. A query without a
+usable answer gets explicit nulls and a ``reason``; the metric then counts it as failed, as the
+benchmark requires. World points are in the scan frame (metres) once the clip's poses are
+registered; :attr:`QueryLocation.units` says which.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+
+from egoloc.errors import InputError
+from egoloc.geometry.aggregate import AGGREGATIONS, aggregate
+from egoloc.geometry.depth import DepthSource
+from egoloc.geometry.localize import backproject, box_center, to_camera_frame, triangulate
+from egoloc.geometry.sfm import ClipPoses
+from egoloc.retrieval.result import QueryResponse
+
+log = logging.getLogger("egoloc.vq3d")
+
+METHODS = ("backproject", "triangulate")
+
+
+@dataclass(frozen=True)
+class LocalizationConfig:
+    """How selected response frames become one 3D point.
+
+    Args:
+        method: ``backproject`` (box centre at its depth, per frame, then aggregated) or
+            ``triangulate`` (N-view triangulation of the box centres; needs two posed frames
+            with parallax).
+        aggregation: one of ``last``, ``mean``, ``nms``, ``weighted``.
+        nms_radius: metres (or reconstruction units): points fused around the best one by
+            ``nms``.
+        depth: the depth source name (:func:`egoloc.geometry.depth.make_depth_source`):
+            ``sfm``, ``network``, ``true``, ``noisy:<inner>``, ``random``.
+        depth_settings: extra settings of the depth source (``min_points``, ``shrink``,
+            ``weights``, ``scale_sigma``, ...).
+        min_score: response frames whose score is below it are not used.
+    """
+
+    method: Literal["backproject", "triangulate"] = "backproject"
+    aggregation: str = "weighted"
+    nms_radius: float = 0.5
+    depth: str = "sfm"
+    depth_settings: dict[str, Any] = field(default_factory=dict)
+    min_score: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise InputError(
+                "localization config", "method", f"one of {', '.join(METHODS)}", self.method
+            )
+        if self.aggregation not in AGGREGATIONS:
+            raise InputError(
+                "localization config",
+                "aggregation",
+                f"one of {', '.join(AGGREGATIONS)}",
+                self.aggregation,
+            )
+
+
+@dataclass(frozen=True)
+class QueryLocation:
+    """The answer for one query.
+
+    Attributes:
+        world: ``(3,)`` the object centre in the clip's world frame, or ``None``.
+        query: ``(3,)`` the same point in the query frame's camera coordinates, or ``None``
+            (no pose for the query frame).
+        query_pose: ``(4, 4)`` the query frame's ``T_world_cam`` that was used, or ``None``.
+        units: ``"metres"`` (registered to the scan) or ``"reconstruction"``.
+        frames: the response frames that contributed a point.
+        points: ``(N, 3)`` their world points (back-projection only; empty for triangulation).
+        scores: ``(N,)`` their detection scores.
+        reason: why ``world`` (or ``query``) is missing, else ``None``.
+    """
+
+    world: np.ndarray | None
+    query: np.ndarray | None
+    query_pose: np.ndarray | None
+    units: str
+    frames: tuple[int, ...] = ()
+    points: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    scores: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    reason: str | None = None
+
+    def to_json(self) -> dict[str, Any]:
+        def vec(v: np.ndarray | None) -> list[float] | None:
+            return None if v is None else [float(x) for x in np.ravel(v)]
+
+        return {
+            "world": vec(self.world),
+            "query": vec(self.query),
+            "query_pose": None if self.query_pose is None else np.asarray(self.query_pose).tolist(),
+            "units": self.units,
+            "frames": list(self.frames),
+            "points": np.asarray(self.points).tolist(),
+            "scores": [float(s) for s in self.scores],
+            "reason": self.reason,
+        }
+
+
+def _frame_pose(poses: ClipPoses, frame: int) -> tuple[np.ndarray | None, int]:
+    """The pose and model id of a frame (``None, -1`` when the frame has none or is unknown)."""
+    try:
+        i = poses.index(frame)
+    except KeyError:
+        return None, -1
+    if poses.source[i] == "none":
+        return None, -1
+    return poses.T_world_cam[i].copy(), int(poses.model_id[i])
+
+
+def localize_query(
+    response: QueryResponse,
+    poses: ClipPoses,
+    depth: DepthSource | None,
+    config: LocalizationConfig,
+    read_image: Callable[[int], np.ndarray] | None = None,
+) -> QueryLocation:
+    """Localise one query from its selected response frames.
+
+    Args:
+        response: the query's score signal with its ``selected`` frames.
+        poses: the clip's poses (ideally registered to the scan frame).
+        depth: the object-depth source (``None`` only with ``method="triangulate"``).
+        config: method, aggregation and depth settings.
+        read_image: ``read_image(frame) -> (H, W, 3) uint8``, for depth sources that look at
+            the image (the network); ``None`` when the source needs no image.
+
+    Returns:
+        The :class:`QueryLocation`; missing parts are ``None`` with a ``reason``.
+    """
+    units = "metres" if poses.registered else "reconstruction"
+    query_pose, query_model = _frame_pose(poses, response.query_frame)
+
+    def missing(reason: str, frames: list[int] | None = None, scores: np.ndarray | None = None):
+        return QueryLocation(
+            None,
+            None,
+            query_pose,
+            units,
+            tuple(frames or ()),
+            scores=np.zeros(0) if scores is None else scores,
+            reason=reason,
+        )
+
+    if poses.camera is None:
+        return missing(f"clip has no camera: {poses.failure}")
+    if not response.selected:
+        return missing(response.note or "no response frame selected")
+
+    used: list[
+        tuple[int, np.ndarray, np.ndarray, float, int]
+    ] = []  # frame, pose, box, score, model
+    for sel in response.selected:
+        if sel.score < config.min_score:
+            continue
+        pose, model = _frame_pose(poses, sel.frame)
+        if pose is not None:
+            used.append(
+                (sel.frame, pose, np.asarray(sel.box, dtype=np.float64), float(sel.score), model)
+            )
+    if not used:
+        return missing("no selected response frame has a pose")
+    # one world frame: the query frame's model, or (query frame unposed) the best-supported one
+    target = query_model if query_model >= 0 else Counter(u[4] for u in used).most_common(1)[0][0]
+    used = [u for u in used if u[4] == target]
+    if not used:
+        return missing("no response frame is posed in the query frame's model")
+
+    frames = [u[0] for u in used]
+    scores = np.array([u[3] for u in used])
+    centers = box_center(np.stack([u[2] for u in used]))
+    if config.method == "triangulate":
+        if len(used) < 2:
+            return missing("triangulation needs two posed response frames", frames, scores)
+        try:
+            world, _ = triangulate(centers, poses.camera, np.stack([u[1] for u in used]))
+        except ValueError as e:
+            return missing(f"triangulation failed: {e}", frames, scores)
+        points = np.zeros((0, 3))
+    else:
+        if depth is None:
+            raise ValueError("localize_query: a depth source is needed for back-projection")
+        pts, kept, kept_scores = [], [], []
+        for (frame, pose, box, score, _), c in zip(used, centers, strict=True):
+            image = read_image(frame) if read_image is not None else None
+            est = depth.object_depth(frame, box, image)
+            if est is None or not np.isfinite(est.depth) or est.depth <= 0:
+                continue
+            pts.append(backproject(c, est.depth, poses.camera, pose))
+            kept.append(frame)
+            kept_scores.append(score)
+        if not pts:
+            return missing("no depth for any posed response frame", frames, scores)
+        points = np.stack(pts)
+        frames, scores = kept, np.array(kept_scores)
+        world = aggregate(
+            points, scores, config.aggregation, np.array(frames), radius=config.nms_radius
+        )
+    query = None if query_pose is None else to_camera_frame(world, query_pose)
+    reason = None if query_pose is not None else "query frame has no pose"
+    return QueryLocation(world, query, query_pose, units, tuple(frames), points, scores, reason)
