@@ -6,6 +6,7 @@ Modules, one per stage: :mod:`~egoloc.data.synthetic.textures` (procedural textu
 :mod:`~egoloc.data.synthetic.render` (the CPU ray caster and sensor effects),
 :mod:`~egoloc.data.synthetic.queries` (visual queries from rendered visibility),
 :mod:`~egoloc.data.synthetic.export` (:func:`generate_world`, the dataset writer),
-:mod:`~egoloc.data.synthetic.truth` (reading the ground truth back) and
-:mod:`~egoloc.data.synthetic.cli` (``egoloc synth``).
+:mod:`~egoloc.data.synthetic.truth` (reading the ground truth back),
+:mod:`~egoloc.data.synthetic.cli` (``egoloc synth``) and
+:mod:`~egoloc.data.synthetic.preview` (``egoloc show-world``).
 """

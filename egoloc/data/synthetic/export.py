@@ -158,10 +158,9 @@ class WorldSettings:
         for name in ("scenes", "clips_per_scene", "frames", "width", "height"):
             if int(getattr(self, name)) < 1:
                 raise InputError("settings", name, "a positive integer", getattr(self, name))
-        if self.queries_per_clip < 0 or self.renderings_per_scan < 0:
-            raise InputError(
-                "settings", "queries_per_clip", "a non-negative integer", self.queries_per_clip
-            )
+        for name in ("queries_per_clip", "renderings_per_scan"):
+            if int(getattr(self, name)) < 0:
+                raise InputError("settings", name, "a non-negative integer", getattr(self, name))
         if not 1 <= self.jpeg_quality <= 100:
             raise InputError(
                 "settings", "jpeg_quality", "an integer in [1, 100]", self.jpeg_quality
