@@ -37,6 +37,7 @@ from matplotlib.collections import LineCollection
 from matplotlib.figure import Figure
 from numpy.typing import ArrayLike
 
+from egoloc.errors import InputError
 from egoloc.geometry.pose import as_array, camera_center
 from egoloc.utils.io import atomic_path, atomic_write
 
@@ -52,6 +53,9 @@ MARKER_COLORS: dict[str, tuple[int, int, int]] = {
 BOX_COLOR = (255, 80, 0)
 """RGB colour of boxes drawn on frames."""
 
+_PLY_VERTEX = np.dtype(
+    [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("r", "u1"), ("g", "u1"), ("b", "u1")]
+)
 _UNIT_LABEL = {"metres": "m", "reconstruction": "units"}
 
 
@@ -322,9 +326,7 @@ def write_ply(
     rgb = np.full((n, 3), 160, np.uint8) if colors is None else np.asarray(colors, np.uint8)
     if rgb.shape != (n, 3):
         raise ValueError(f"write_ply: colors must be ({n}, 3), got {rgb.shape}")
-    vertex = np.empty(
-        n, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("r", "u1"), ("g", "u1"), ("b", "u1")]
-    )
+    vertex = np.empty(n, dtype=_PLY_VERTEX)
     vertex["x"], vertex["y"], vertex["z"] = pts.T
     vertex["r"], vertex["g"], vertex["b"] = rgb.T
     header = (
@@ -337,6 +339,35 @@ def write_ply(
         f.write(header.encode("ascii"))
         f.write(vertex.tobytes())
     return Path(path)
+
+
+def read_ply(path: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray]:
+    """Read a PLY file written by :func:`write_ply`.
+
+    Returns:
+        ``(points (N, 3) float32, colors (N, 3) uint8)``.
+
+    Raises:
+        InputError: a file of another layout (not binary little-endian ``x y z red green
+            blue`` vertices).
+    """
+    blob = Path(path).read_bytes()
+    end = blob.find(b"end_header\n")
+    header = blob[: max(end, 0)].decode("ascii", "replace").splitlines()
+    props = [line.split()[1:] for line in header if line.startswith("property")]
+    expected = [["float", "x"], ["float", "y"], ["float", "z"]]
+    expected += [["uchar", c] for c in ("red", "green", "blue")]
+    counts = [line.split()[-1] for line in header if line.startswith("element vertex")]
+    if end < 0 or header[:2] != ["ply", "format binary_little_endian 1.0"] or props != expected:
+        raise InputError(path, "header", "a binary PLY of x, y, z, red, green, blue vertices")
+    n = int(counts[0]) if counts else -1
+    start = end + len("end_header\n")
+    if n < 0 or len(blob) - start != n * _PLY_VERTEX.itemsize:
+        found = (len(blob) - start) / _PLY_VERTEX.itemsize
+        raise InputError(path, "element vertex", f"{n} vertices", round(found, 2))
+    data = np.frombuffer(blob, dtype=_PLY_VERTEX, offset=start)
+    points = np.stack([data["x"], data["y"], data["z"]], axis=1)
+    return points, np.stack([data["r"], data["g"], data["b"]], axis=1)
 
 
 def sphere_points(center: ArrayLike, radius: float, n: int = 400, seed: int = 0) -> np.ndarray:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from egoloc.errors import InputError
 from egoloc.geometry.pose import look_at, rotation_about_axis, transform_points
 from egoloc.report import (
     MARKER_COLORS,
@@ -14,6 +15,7 @@ from egoloc.report import (
     estimate_up,
     fit_image,
     polyline_points,
+    read_ply,
     save_figure,
     save_image,
     scene_cloud,
@@ -23,25 +25,6 @@ from egoloc.report import (
     unit_label,
     write_ply,
 )
-
-PLY_DTYPE = [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("r", "u1"), ("g", "u1"), ("b", "u1")]
-
-
-def read_ply(path):
-    """A minimal reader of the binary PLY files write_ply makes (header checked)."""
-    blob = path.read_bytes()
-    end = blob.index(b"end_header\n") + len(b"end_header\n")
-    header = blob[:end].decode("ascii").splitlines()
-    assert header[0] == "ply" and header[1] == "format binary_little_endian 1.0"
-    n = int(next(line for line in header if line.startswith("element vertex")).split()[-1])
-    props = [line.split()[1:] for line in header if line.startswith("property")]
-    assert props == [["float", "x"], ["float", "y"], ["float", "z"], ["uchar", "red"],
-                     ["uchar", "green"], ["uchar", "blue"]]  # fmt: skip
-    data = np.frombuffer(blob[end:], dtype=PLY_DTYPE)
-    assert len(data) == n
-    return np.stack([data["x"], data["y"], data["z"]], 1), np.stack(
-        [data["r"], data["g"], data["b"]], 1
-    )
 
 
 def _walk(n: int = 12, up=(0.0, 0.0, 1.0)) -> np.ndarray:
@@ -161,6 +144,13 @@ def test_ply_round_trip(tmp_path):
     assert (grey == 160).all() and len(grey_pts) == 3
     with pytest.raises(ValueError, match="colors"):
         write_ply(tmp_path / "x.ply", pts, rgb[:3])
+    (tmp_path / "ascii.ply").write_text("ply\nformat ascii 1.0\nelement vertex 0\nend_header\n")
+    with pytest.raises(InputError, match="header"):
+        read_ply(tmp_path / "ascii.ply")
+    blob = (tmp_path / "s.ply").read_bytes()
+    (tmp_path / "cut.ply").write_bytes(blob[:-7])
+    with pytest.raises(InputError, match="50 vertices"):
+        read_ply(tmp_path / "cut.ply")
 
 
 def test_markers_and_scene_cloud():
