@@ -10,11 +10,12 @@ explicitly marked unposed.
 3. :func:`match_sequential`: each frame against its ``overlap`` successors (plus quadratic
    steps), with loop detection when a vocabulary tree is given;
 4. :func:`run_mapping`: COLMAP's incremental mapper (the paper's settings) or the global
-   mapper, every model kept;
+   mapper, every model kept, on every frame (or every ``map_every``-th: a faster map, the
+   others localised);
 5. :func:`merge_models`: models that share registered frames are aligned into the largest
    one; the others stay separate, told apart by ``model_id``;
-6. :func:`localize_unregistered`: frames the mapper left out are matched again (guided
-   matching) to their nearest posed frames; their 2D-3D correspondences come through those
+6. :func:`localize_unregistered`: frames the mapper left out are matched to their nearest
+   posed frames; their 2D-3D correspondences come through those
    matches (keypoints of posed frames that see map points, plus keypoints seen by two or
    more posed frames, triangulated from their poses) and their poses are estimated and
    refined by pycolmap (LO-RANSAC, then non-linear refinement).
@@ -98,7 +99,9 @@ class SfMConfig:
     vocab_tree_path: str | None = None  # enables loop detection
     loop_detection_period: int = 10
     two_view_min_inliers: int = 15
-    guided_matching: bool = False  # more matches along each verified epipolar geometry
+    # guided matching finds more matches along each verified two-view geometry; it helped on
+    # fast turns but can corrupt the map where a pair is fitted by a homography (rotation)
+    guided_matching: bool = False
     # mapping
     mapper: str = "incremental"  # or "global"
     abs_pose_min_num_inliers: int = 15
@@ -106,10 +109,11 @@ class SfMConfig:
     abs_pose_min_inlier_ratio: float = 0.2
     ba_global_max_num_iterations: int = 30
     min_model_size: int = 10
+    map_every: int = 1  # the mapper sees every k-th frame; the others are localised
     # localisation of unregistered frames
     localize: bool = True
     loc_neighbors: int = 10  # nearest posed frames each unposed frame is matched against
-    loc_guided_matching: bool = True  # match those pairs again with guided matching
+    loc_guided_matching: bool = False  # match those pairs again, with guided matching
     loc_rounds: int = 2  # localised frames serve as references in the next round
     loc_min_inliers: int = 15
     loc_min_inlier_ratio: float = 0.1
@@ -137,6 +141,8 @@ class SfMConfig:
             )
         if self.mapper not in ("incremental", "global"):
             raise InputError("SfMConfig", "mapper", '"incremental" or "global"', self.mapper)
+        if self.map_every < 1:
+            raise InputError("SfMConfig", "map_every", "a positive integer", self.map_every)
         if self.reg_min_renderings < 3:
             raise InputError(
                 "SfMConfig",
@@ -659,10 +665,12 @@ def extract_features(
 
     Args:
         prior_focal: whether the camera's focal length is known (it seeds the mapper's
-            initialisation; unknown focal lengths are guessed and refined).
+            initialisation; unknown focal lengths are guessed and refined). A fisheye guess
+            is always used as a prior: COLMAP verifies fisheye pairs only through an essential
+            matrix on the rays (without one, every pair fails verification).
     """
     cam = camera.to_colmap()
-    cam.has_prior_focal_length = prior_focal
+    cam.has_prior_focal_length = prior_focal or cam.is_perspective_fisheye()
     with open_database(db_path) as db:
         camera_id = db.write_camera(cam)
     reader = pycolmap.ImageReaderOptions()
@@ -1394,6 +1402,7 @@ _MAPPING_SETTINGS = (
     "abs_pose_min_inlier_ratio",
     "ba_global_max_num_iterations",
     "min_model_size",
+    "map_every",
     "seed",
 )
 
@@ -1487,7 +1496,10 @@ def reconstruct(
     timings["matching"] = steps.seconds("matching")
     if not steps.done("mapping", mapping_key):
         t = time.perf_counter()
-        run_mapping(db_path, image_dir, names, models_dir, conf, refine_intrinsics=camera is None)
+        keyframes = [n for i, n in enumerate(sorted(names)) if i % conf.map_every == 0]
+        run_mapping(
+            db_path, image_dir, keyframes, models_dir, conf, refine_intrinsics=camera is None
+        )
         steps.mark("mapping", time.perf_counter() - t, mapping_key)
     timings["mapping"] = steps.seconds("mapping")
 

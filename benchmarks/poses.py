@@ -1,0 +1,208 @@
+"""Benchmark of the pose stage on the synthetic world (a benchmark, not a test).
+
+On synthetic clips made from ``--seed`` (default: one clip of 300 frames at ``hard``
+difficulty: motion blur, fast head turns, a strongly distorted fisheye), every clip is posed
+with :func:`egoloc.geometry.clip_poses.pose_clip` (the dataset's intrinsics, or
+``--self-calibrate``) and registered to the scan with the reference renderings only; the
+poses are then compared with the true ones. Over all frames of all clips it reports:
+
+- ``posed_fraction_mapper``: frames posed by the mapper; ``posed_fraction``: frames with a
+  pose of any source (mapper or localised);
+- ``median_center_error_rel``, ``p90_center_error_rel``: camera-centre error over the room
+  size (the room's largest dimension), over the posed frames of registered clips;
+- ``median_rotation_error_deg``: rotation error of the same frames;
+- ``s_per_frame``: seconds per frame of each step (calibration, features, matching, mapping,
+  merging, localisation, registration, total), on this machine with ``--threads`` threads;
+- per clip: the same figures, the registration residual and any failure.
+
+Usage::
+
+    python benchmarks/poses.py --seed 0 --json poses.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import platform
+import sys
+import tempfile
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from egoloc.cli import setup_logging
+from egoloc.data.ego4d import load_intrinsics
+from egoloc.data.manifest import Manifest
+from egoloc.data.synthetic.cli import parse_size
+from egoloc.data.synthetic.export import WorldSettings, generate_world
+from egoloc.data.synthetic.truth import ClipTruth, load_clip_truth, load_world
+from egoloc.geometry.camera import Camera
+from egoloc.geometry.clip_poses import ClipPoses, ReferenceRenderings, SfMConfig, pose_clip
+from egoloc.geometry.pose import rotation_angle_deg
+from egoloc.utils.io import write_json
+
+log = logging.getLogger("egoloc.benchmarks.poses")
+
+
+def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
+    c = SfMConfig()
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--seed", type=int, required=True, help="seed of the synthetic world")
+    p.add_argument("--json", type=Path, required=True, help="where to write the figures")
+    p.add_argument("--work", type=Path, help="folder for the world and poses (default: temporary)")
+    p.add_argument("--scenes", type=int, default=1)
+    p.add_argument("--clips-per-scene", type=int, default=1)
+    p.add_argument("--frames", type=int, default=300, help="frames per clip")
+    p.add_argument("--difficulty", default="hard")
+    p.add_argument("--size", default="480x360", help="frame size WxH")
+    p.add_argument("--renderings", type=int, default=36, help="reference renderings per scan")
+    p.add_argument("--self-calibrate", action="store_true", help="ignore the given intrinsics")
+    p.add_argument("--mapper", default=c.mapper, choices=("incremental", "global"))
+    p.add_argument("--max-features", type=int, default=4096, help="SIFT features per image")
+    p.add_argument("--guided", action="store_true", help="guided sequential matching")
+    p.add_argument("--threads", type=int, default=2)
+    return p.parse_args(argv)
+
+
+def clip_errors(poses: ClipPoses, truth: ClipTruth) -> dict[str, np.ndarray]:
+    """Centre errors over the room size and rotation errors (degrees) of the posed frames,
+    shape ``(K,)`` each (empty when the clip is not registered: its frame is not the scan's)."""
+    if not poses.registered:
+        return {"center_rel": np.zeros(0), "rotation_deg": np.zeros(0)}
+    rows = np.flatnonzero(poses.posed)
+    T, G = poses.T_world_cam[rows], truth.T_world_cam[poses.frame_numbers[rows]]
+    room = float(np.max(truth.room_size))
+    return {
+        "center_rel": np.linalg.norm(T[:, :3, 3] - G[:, :3, 3], axis=1) / room,
+        "rotation_deg": rotation_angle_deg(T[:, :3, :3], G[:, :3, :3]),
+    }
+
+
+def figures(
+    sources: np.ndarray, center_rel: np.ndarray, rotation_deg: np.ndarray
+) -> dict[str, Any]:
+    """The headline figures of frames with these sources and errors."""
+    n = max(len(sources), 1)
+
+    def stat(values: np.ndarray, q: float) -> float | None:
+        return float(np.percentile(values, q)) if len(values) else None
+
+    return {
+        "frames": int(len(sources)),
+        "posed_fraction_mapper": float(np.sum(sources == "mapper") / n),
+        "posed_fraction": float(np.sum(sources != "none") / n),
+        "median_center_error_rel": stat(center_rel, 50),
+        "p90_center_error_rel": stat(center_rel, 90),
+        "median_rotation_error_deg": stat(rotation_deg, 50),
+    }
+
+
+def clip_camera(manifest: Manifest, scan_uid: str, width: int, height: int) -> Camera:
+    """The dataset's intrinsics of a scan at a resolution."""
+    f = load_intrinsics(manifest.intrinsics)[scan_uid][(width, height)]
+    return Camera.radial_fisheye(f.f, f.cx, f.cy, f.k1, f.k2, width, height)
+
+
+def run(args: argparse.Namespace, work: Path) -> dict[str, Any]:
+    width, height = parse_size(args.size)
+    settings = WorldSettings(
+        scenes=args.scenes,
+        clips_per_scene=args.clips_per_scene,
+        frames=args.frames,
+        queries_per_clip=0,
+        difficulty=args.difficulty,
+        width=width,
+        height=height,
+        renderings_per_scan=args.renderings,
+    )
+    manifest = generate_world(work / f"world-seed{args.seed}", args.seed, settings)
+    conf = SfMConfig(
+        mapper=args.mapper,
+        max_num_features=args.max_features,
+        guided_matching=args.guided,
+        num_threads=args.threads,
+    )
+    clips, sources, centre, rotation = [], [], [], []
+    timings: dict[str, float] = {}
+    for clip_uid in sorted(load_world(manifest)["clips"]):
+        truth = load_clip_truth(manifest, clip_uid)
+        frames = [
+            (f, manifest.frames.path(clip_uid, f)) for f in manifest.frames.frame_numbers(clip_uid)
+        ]
+        r = manifest.renderings[truth.scan_uid]
+        given = clip_camera(manifest, truth.scan_uid, width, height)
+        # the synthetic scans are rendered with the clip camera of the intrinsics file
+        renderings = ReferenceRenderings.load(r.list_path, r.images_dir, given)
+        camera = None if args.self_calibrate else given
+        poses = pose_clip(frames, renderings, work / "poses" / clip_uid, conf, camera)
+        errors = clip_errors(poses, truth)
+        clips.append(
+            {
+                "clip_uid": clip_uid,
+                **figures(poses.source, errors["center_rel"], errors["rotation_deg"]),
+                "models": poses.summary()["models"],
+                "registered": poses.registered,
+                "sim3_residual_m": poses.sim3_residual,
+                "camera": None if poses.camera is None else poses.camera.to_dict(),
+                "true_camera": truth.camera.to_dict(),
+                "failure": poses.failure,
+                "timings_s": poses.timings,
+            }
+        )
+        sources.append(poses.source)
+        centre.append(errors["center_rel"])
+        rotation.append(errors["rotation_deg"])
+        for step, seconds in poses.timings.items():
+            timings[step] = timings.get(step, 0.0) + seconds
+    n_frames = sum(len(s) for s in sources)
+    return {
+        "seed": args.seed,
+        "settings": {
+            "difficulty": args.difficulty,
+            "frames_per_clip": args.frames,
+            "clips": len(clips),
+            "size": [width, height],
+            "renderings_per_scan": args.renderings,
+            "self_calibrate": args.self_calibrate,
+            "mapper": args.mapper,
+            "max_num_features": args.max_features,
+            "guided_matching": args.guided,
+            "threads": args.threads,
+        },
+        **figures(np.concatenate(sources), np.concatenate(centre), np.concatenate(rotation)),
+        "registered_clips": sum(c["registered"] for c in clips),
+        "s_per_frame": {step: seconds / max(n_frames, 1) for step, seconds in timings.items()},
+        "machine": {
+            "python": platform.python_version(),
+            "processor": platform.processor() or platform.machine(),
+        },
+        "clips": clips,
+    }
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = parse_args(argv)
+    setup_logging()
+    if args.work is not None:
+        result = run(args, args.work)
+    else:
+        with tempfile.TemporaryDirectory(prefix="egoloc-poses-bench-") as tmp:
+            result = run(args, Path(tmp))
+    write_json(args.json, result)
+    keys = (
+        "posed_fraction_mapper",
+        "posed_fraction",
+        "median_center_error_rel",
+        "p90_center_error_rel",
+        "median_rotation_error_deg",
+    )
+    print(" ".join(f"{k}={result[k]}" for k in keys))
+    print("s_per_frame:", {k: round(v, 4) for k, v in result["s_per_frame"].items()})
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,199 @@
+"""The pose stage end to end on a small synthetic clip: poses against the truth after a
+registration that uses only the reference renderings, localisation of frames the mapper
+cannot register, per-clip failures, caching and resuming after an interrupted run."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import cv2
+import numpy as np
+import pytest
+
+from egoloc.data.ego4d import load_intrinsics
+from egoloc.data.synthetic.export import WorldSettings, generate_world
+from egoloc.data.synthetic.truth import load_clip_truth, load_world
+from egoloc.geometry import clip_poses
+from egoloc.geometry.camera import Camera
+from egoloc.geometry.clip_poses import ClipPoses, ReferenceRenderings, SfMConfig, pose_clip
+from egoloc.geometry.pose import Sim3, rotation_angle_deg
+from egoloc.geometry.sfm import database_readable, reconstruct
+
+pytestmark = pytest.mark.slow
+
+CONF = SfMConfig(max_num_features=2048)
+
+
+@pytest.fixture(scope="module")
+def clip(tmp_path_factory):
+    """A 40-frame easy fisheye clip of 320x240 with 12 reference renderings."""
+    settings = WorldSettings(
+        scenes=1,
+        clips_per_scene=1,
+        frames=40,
+        queries_per_clip=0,
+        difficulty="easy",
+        width=320,
+        height=240,
+        renderings_per_scan=12,
+    )
+    manifest = generate_world(tmp_path_factory.mktemp("sfm") / "world", 0, settings)
+    (clip_uid,) = load_world(manifest)["clips"]
+    truth = load_clip_truth(manifest, clip_uid)
+    frames = [
+        (f, manifest.frames.path(clip_uid, f)) for f in manifest.frames.frame_numbers(clip_uid)
+    ]
+    f = load_intrinsics(manifest.intrinsics)[truth.scan_uid][(320, 240)]
+    camera = Camera.radial_fisheye(f.f, f.cx, f.cy, f.k1, f.k2, 320, 240)
+    r = manifest.renderings[truth.scan_uid]
+    renderings = ReferenceRenderings.load(r.list_path, r.images_dir, camera)
+    return frames, renderings, camera, truth
+
+
+def _align(T_est: np.ndarray, T_true: np.ndarray) -> Sim3:
+    """The Sim3 taking estimated poses onto true ones: the mean of their rotation offsets, then
+    scale and translation of the centres by least squares (a centre-only fit is ill-posed on a
+    near-straight path)."""
+    U, _, Vt = np.linalg.svd(
+        np.sum(T_true[:, :3, :3] @ np.swapaxes(T_est[:, :3, :3], 1, 2), axis=0)
+    )
+    R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    src, dst = T_est[:, :3, 3] @ R.T, T_true[:, :3, 3]
+    cs, cd = src - src.mean(axis=0), dst - dst.mean(axis=0)
+    scale = float(np.sum(cs * cd) / np.sum(cs * cs))
+    return Sim3(scale, R, dst.mean(axis=0) - scale * src.mean(axis=0))
+
+
+def _errors(poses: ClipPoses, truth, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    T, G = poses.T_world_cam[rows], truth.T_world_cam[poses.frame_numbers[rows]]
+    centre = np.linalg.norm(T[:, :3, 3] - G[:, :3, 3], axis=1) / truth.room_size.max()
+    return centre, rotation_angle_deg(T[:, :3, :3], G[:, :3, :3])
+
+
+def test_poses_match_the_truth_after_registration(clip, tmp_path, monkeypatch) -> None:
+    frames, renderings, camera, truth = clip
+    poses = pose_clip(frames, renderings, tmp_path, CONF, camera)
+    assert poses.failure is None and poses.registered and poses.units == "metres"
+    assert poses.posed.mean() >= 0.95
+    centre, rotation = _errors(poses, truth, np.flatnonzero(poses.posed))
+    assert np.median(centre) < 0.01 and np.percentile(centre, 90) < 0.02
+    assert np.median(rotation) < 1.0
+    assert poses.sim3_residual < 0.05
+    # the sparse points are in the scan frame: seen in front of the camera, at the true depth
+    fn = int(poses.frame_numbers[np.flatnonzero(poses.source == "mapper")[0]])
+    pixels, ids = poses.observations(fn)
+    assert len(ids) > 20
+    T = poses.pose(fn)
+    depth = ((poses.points3d[ids] - T[:3, 3]) @ T[:3, :3])[:, 2]
+    true_depth = truth.depth(fn)[pixels[:, 1].astype(int), pixels[:, 0].astype(int)]
+    assert np.median(np.abs(depth - true_depth) / true_depth) < 0.03
+    for step in ("features", "matching", "mapping", "localization", "registration", "total"):
+        assert poses.timings[step] >= 0.0
+    # a second call reads the cache
+    monkeypatch.setattr(clip_poses, "reconstruct", None)
+    again = pose_clip(frames, renderings, tmp_path, CONF, camera)
+    np.testing.assert_array_equal(again.T_world_cam, poses.T_world_cam)
+
+
+def _degrade(path, out) -> None:
+    """A blurred, dark and noisy copy of a frame."""
+    image = cv2.imread(str(path)).astype(np.float32)
+    image = cv2.GaussianBlur(image, (0, 0), 1.2) * 0.5
+    image += np.random.default_rng(0).normal(0.0, 4.0, image.shape)
+    cv2.imwrite(str(out), np.clip(image, 0, 255).astype(np.uint8))
+
+
+def test_frames_kept_from_the_mapper_are_localised(clip, tmp_path) -> None:
+    """The mapper sees every other frame only; the rest, two of them degraded, are localised
+    against its map and agree with the truth as well as the mapper's poses do."""
+    frames, _, camera, truth = clip
+    degraded = {15, 27}
+    copies = []
+    for fn, path in frames:
+        out = tmp_path / "frames" / f"{fn:06d}.jpg"
+        out.parent.mkdir(exist_ok=True)
+        if fn in degraded:
+            _degrade(path, out)
+        else:
+            shutil.copyfile(path, out)
+        copies.append((fn, out))
+    conf = SfMConfig(max_num_features=2048, map_every=2)
+    poses = reconstruct(copies, tmp_path / "sfm", conf, camera)
+    odd = poses.frame_numbers % 2 == 1
+    assert np.all(poses.source[~odd] == "mapper")
+    assert np.all(poses.source[odd] == "localized")
+    assert np.all(poses.num_inliers[odd] >= conf.loc_min_inliers)
+    assert np.all(poses.inlier_ratio[odd] >= conf.loc_min_inlier_ratio)
+    # compare with the truth after one Sim3 fitted on the mapper's frames only
+    G = truth.T_world_cam[poses.frame_numbers]
+    mapper = ~odd
+    sim3 = _align(poses.T_world_cam[mapper], G[mapper])
+    aligned = sim3.apply_pose(poses.T_world_cam)
+    centre = np.linalg.norm(aligned[:, :3, 3] - G[:, :3, 3], axis=1) / truth.room_size.max()
+    rotation = rotation_angle_deg(aligned[:, :3, :3], G[:, :3, :3])
+    assert np.median(centre[odd]) < 2 * np.median(centre[mapper]) + 0.002
+    assert centre[odd].max() < 0.02 and rotation[odd].max() < 2.0
+    for fn in degraded:
+        assert centre[poses.index(fn)] < 0.02
+    pixels, ids = poses.observations(15)
+    assert len(ids) == poses.num_inliers[poses.index(15)] and pixels.shape == (len(ids), 2)
+    # the observations of localised frames are real: their points project where they are seen
+    T = poses.pose(15)
+    residual = np.linalg.norm(
+        camera.project((poses.points3d[ids] - T[:3, 3]) @ T[:3, :3]) - pixels, axis=1
+    )
+    assert np.median(residual) < 1.5 and np.percentile(residual, 95) < conf.loc_max_error
+
+
+def test_renderings_that_do_not_register_fail_the_registration_only(clip, tmp_path) -> None:
+    frames, renderings, camera, _ = clip
+    noise_dir = tmp_path / "noise"
+    noise_dir.mkdir()
+    rng = np.random.default_rng(1)
+    for name, _ in renderings.centres:
+        cv2.imwrite(str(noise_dir / name), rng.integers(0, 255, (240, 320, 3), dtype=np.uint8))
+    foreign = ReferenceRenderings(noise_dir, renderings.centres, camera)
+    poses = pose_clip(frames, foreign, tmp_path / "work", CONF, camera)
+    assert not poses.registered and poses.units == "reconstruction"
+    assert poses.failure.startswith("registration failed")
+    assert poses.posed.mean() >= 0.95  # the reconstruction itself is kept
+    assert poses.report["registration"]["renderings"] == len(renderings.centres)
+
+
+def test_a_clip_that_does_not_reconstruct_is_a_clean_failure(clip, tmp_path) -> None:
+    frames, renderings, camera, _ = clip
+    blank = []
+    for fn, _ in frames[:15]:
+        out = tmp_path / "blank" / f"{fn:06d}.jpg"
+        out.parent.mkdir(exist_ok=True)
+        cv2.imwrite(str(out), np.full((240, 320, 3), 128, dtype=np.uint8))
+        blank.append((fn, out))
+    poses = pose_clip(blank, renderings, tmp_path / "work", CONF, camera)
+    assert "reconstructed no model" in poses.failure
+    assert not poses.posed.any() and len(poses.frame_numbers) == 15
+    assert ClipPoses.load(tmp_path / "work").failure == poses.failure
+    missing = [*frames[:10], (99, tmp_path / "missing.jpg")]
+    poses = pose_clip(missing, renderings, tmp_path / "work2", CONF, camera)
+    assert "missing.jpg" in poses.failure and not poses.posed.any()
+
+
+def test_a_corrupt_database_is_rebuilt_on_rerun(clip, tmp_path) -> None:
+    frames, _, camera, _ = clip
+    first = reconstruct(frames[:25], tmp_path, CONF, camera)
+    assert first.posed.mean() >= 0.9
+    # a rerun finds garbage where the database was (its state still says all steps were done)
+    (tmp_path / "database.db").write_bytes(b"SQLite format 3\x00" + b"\xff" * 4096)
+    again = reconstruct(frames[:25], tmp_path, CONF, camera)
+    assert database_readable(tmp_path / "database.db") and again.posed.mean() >= 0.9
+    # an interruption during matching: the matches are dropped, matching and mapping redone
+    state = json.loads((tmp_path / "state.json").read_text())
+    del state["done"]["matching"]
+    (tmp_path / "state.json").write_text(json.dumps(state))
+    third = reconstruct(frames[:25], tmp_path, CONF, camera)
+    assert third.posed.mean() >= 0.9
+    assert "matching" in json.loads((tmp_path / "state.json").read_text())["done"]
+    # a rerun with every step done reads the models back
+    fourth = reconstruct(frames[:25], tmp_path, CONF, camera)
+    np.testing.assert_array_equal(fourth.source, third.source)
+    assert fourth.timings["mapping"] == third.timings["mapping"]
