@@ -13,7 +13,9 @@ command can take the folder alone.
       "intrinsics": "intrinsics.json",     # per-scan intrinsics (or null: self-calibrate)
       "frames": {"root": "clips", "pattern": "{clip_uid}/{frame_number:06d}.jpg"},
       "renderings": {"<scan_uid>": {"list": "scans/<scan_uid>/renderings.txt",
-                                    "images": "scans/<scan_uid>/renderings"}},
+                                    "images": "scans/<scan_uid>/renderings",
+                                    "camera": {...}}},   # optional: their intrinsics
+                                                         # (Camera.to_dict); absent: estimated
       "ground_truth": "ground_truth",      # synthetic worlds only: never read by the pipeline
       "extra": {...}                       # generator settings, seed, ...
     }
@@ -38,10 +40,12 @@ FORMAT = "egoloc-dataset"
 
 @dataclass(frozen=True)
 class Renderings:
-    """Reference renderings of one scan: a ``name X Y Z`` list and the folder of its images."""
+    """Reference renderings of one scan: a ``name X Y Z`` list, the folder of its images and,
+    when known, their intrinsics (``egoloc.geometry.camera.Camera.to_dict`` form)."""
 
     list_path: Path
     images_dir: Path
+    camera: dict[str, Any] | None = None
 
 
 @dataclass(frozen=True)
@@ -69,7 +73,12 @@ class Manifest:
             path = path / MANIFEST_NAME
         data = read_json(path)
         if not isinstance(data, dict) or data.get("format") != FORMAT:
-            raise InputError(path, "format", f'"{FORMAT}"', data.get("format") if isinstance(data, dict) else data)
+            raise InputError(
+                path,
+                "format",
+                f'"{FORMAT}"',
+                data.get("format") if isinstance(data, dict) else data,
+            )
         root = path.parent
 
         def opt(key: str) -> Path | None:
@@ -88,8 +97,15 @@ class Manifest:
         renderings = {}
         for scan, entry in (data.get("renderings") or {}).items():
             if not (isinstance(entry, dict) and {"list", "images"} <= entry.keys()):
-                raise InputError(path, f"renderings[{scan!r}]", 'an object with "list" and "images"', entry)
-            renderings[scan] = Renderings(root / entry["list"], root / entry["images"])
+                raise InputError(
+                    path, f"renderings[{scan!r}]", 'an object with "list" and "images"', entry
+                )
+            camera = entry.get("camera")
+            if camera is not None and not isinstance(camera, dict):
+                raise InputError(
+                    path, f"renderings[{scan!r}].camera", "a camera object or null", camera
+                )
+            renderings[scan] = Renderings(root / entry["list"], root / entry["images"], camera)
         return cls(
             root=root,
             vq2d=root / data["vq2d"],
@@ -124,6 +140,7 @@ class Manifest:
             "frames": {"root": rel(self.frames.root), "pattern": self.frames.pattern},
             "renderings": {
                 scan: {"list": rel(r.list_path), "images": rel(r.images_dir)}
+                | ({} if r.camera is None else {"camera": r.camera})
                 for scan, r in sorted(self.renderings.items())
             },
             "ground_truth": rel(self.ground_truth),

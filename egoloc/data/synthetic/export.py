@@ -579,7 +579,9 @@ def _generate(root: Path, seed: int, s: WorldSettings, key: str) -> None:
             bar.update(1)
         if listing:
             write_renderings(scan_dir / "renderings.txt", listing)
-            renderings[scan_uid] = Renderings(scan_dir / "renderings.txt", scan_dir / "renderings")
+            renderings[scan_uid] = Renderings(
+                scan_dir / "renderings.txt", scan_dir / "renderings", camera.to_dict()
+            )
 
         clip_uids = []
         for ci in range(s.clips_per_scene):
