@@ -1,0 +1,173 @@
+"""The paper's ablations on a dataset with ground truth: one table each.
+
+* ``strategy``: response-frame selection (last peak, top peak, all peaks, the true track);
+* ``aggregation``: fusing the per-view points (last, mean, NMS, detection-score weighted);
+* ``depth``: the depth source (network, SfM points, true depth, true depth with scale or
+  shift noise, random depth) and N-view triangulation without depth;
+* ``window``: ``peak_window`` selection for several thresholds.
+
+Poses and retrieval scores are computed once per clip (the pipeline's caches); every row only
+re-runs peak selection and localisation, so a table costs seconds once the base run is done.
+The ``network`` row needs depth weights (``--depth-weights``); without them it is reported as
+skipped rather than run with random weights. Each table is written as Markdown and all as
+JSON (``ablations.md``, ``ablations.json``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from egoloc.evaluation import evaluate
+from egoloc.pipeline import Dataset, PipelineConfig, predictions_for, run_dataset
+from egoloc.utils.io import atomic_write, write_json
+
+log = logging.getLogger("egoloc.ablation")
+
+Variant = Callable[[PipelineConfig], PipelineConfig]
+
+
+def _peaks(**kw: Any) -> Variant:
+    return lambda c: dataclasses.replace(c, peaks=dataclasses.replace(c.peaks, **kw))
+
+
+def _loc(**kw: Any) -> Variant:
+    return lambda c: dataclasses.replace(c, localization=dataclasses.replace(c.localization, **kw))
+
+
+TABLES: dict[str, list[tuple[str, Variant]]] = {
+    "strategy": [
+        ("last peak", _peaks(strategy="last_peak")),
+        ("top peak", _peaks(strategy="top_peak")),
+        ("all peaks", _peaks(strategy="all_peaks")),
+        ("true track (oracle)", _peaks(strategy="gt_track")),
+    ],
+    "aggregation": [(name, _loc(aggregation=name)) for name in ("last", "mean", "nms", "weighted")],
+    "depth": [
+        ("network", _loc(depth="network")),
+        ("SfM points", _loc(depth="sfm")),
+        ("true depth (oracle)", _loc(depth="true")),
+        (
+            "true x (1 + N(0, 0.1)) scale noise",
+            _loc(depth="noisy:true", depth_settings={"scale_sigma": 0.1}),
+        ),
+        (
+            "true + N(0, 0.2 m) shift noise",
+            _loc(depth="noisy:true", depth_settings={"shift_sigma": 0.2}),
+        ),
+        ("random depth", _loc(depth="random")),
+        ("triangulation (no depth)", _loc(method="triangulate")),
+    ],
+    "window": [
+        (f"peak window, ratio {r}", _peaks(strategy="peak_window", window_ratio=r))
+        for r in (0.5, 0.7, 0.8, 0.9)
+    ],
+}
+
+COLUMNS = ("succ", "succ_star", "l2", "angle", "qwp")
+
+
+def run_ablations(
+    dataset: Dataset,
+    model: Any,
+    work_dir: str | Path,
+    base: PipelineConfig,
+    tables: list[str] | None = None,
+    depth_model: Any = None,
+) -> dict[str, list[dict[str, Any]]]:
+    """Run the ablation tables.
+
+    Args:
+        dataset: a dataset whose VQ3D file has ground truth.
+        model: the retrieval model.
+        work_dir: the pipeline's work folder (caches shared by every row).
+        base: the settings every row starts from.
+        tables: which tables (default: all of :data:`TABLES`).
+        depth_model: a loaded depth network for the ``network`` row (``None``: skipped).
+
+    Returns:
+        Per table, one row per variant: its label, the metrics (or why it was skipped).
+    """
+    out: dict[str, list[dict[str, Any]]] = {}
+    for table in tables or list(TABLES):
+        rows = []
+        for label, variant in TABLES[table]:
+            config = variant(base)
+            if "network" in config.localization.depth and depth_model is None:
+                rows.append({"variant": label, "skipped": "no depth weights given"})
+                continue
+            results = run_dataset(dataset, model, work_dir, config, depth_model=depth_model)
+            metrics = evaluate(dataset.vq3d, predictions_for(dataset, results)).metrics
+            log.info("%s / %s: %s", table, label, metrics)
+            rows.append({"variant": label, **metrics})
+        out[table] = rows
+    return out
+
+
+def format_tables(tables: dict[str, list[dict[str, Any]]]) -> str:
+    """The tables as Markdown."""
+
+    def cell(v: Any) -> str:
+        return "-" if v is None else f"{v:.2f}" if isinstance(v, float) else str(v)
+
+    lines = []
+    for name, rows in tables.items():
+        lines += [
+            f"## {name}",
+            "",
+            "| variant | Succ % | Succ* % | L2 m | Angle rad | QwP % |",
+            "|---|---|---|---|---|---|",
+        ]
+        for r in rows:
+            if "skipped" in r:
+                lines.append(f"| {r['variant']} | skipped: {r['skipped']} | | | | |")
+            else:
+                lines.append(
+                    "| " + " | ".join([r["variant"], *(cell(r[c]) for c in COLUMNS)]) + " |"
+                )
+        lines.append("")
+    return "\n".join(lines)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--data", required=True, type=Path, help="dataset folder (manifest.json)")
+    parser.add_argument("--out", required=True, type=Path, help="output folder")
+    parser.add_argument("--model", type=Path, default=None, help="retrieval checkpoint")
+    parser.add_argument(
+        "--tables", default=",".join(TABLES), help=f"comma list of {', '.join(TABLES)}"
+    )
+    parser.add_argument("--depth-weights", type=Path, default=None, help="depth network checkpoint")
+    parser.add_argument("--device", default="cpu")
+
+
+def run(args: argparse.Namespace) -> int:
+    from egoloc.data.manifest import Manifest
+    from egoloc.errors import InputError
+    from egoloc.models.module import DEFAULT_CHECKPOINT, load_retrieval_model
+
+    tables = [t.strip() for t in args.tables.split(",") if t.strip()]
+    unknown = [t for t in tables if t not in TABLES]
+    if unknown:
+        raise InputError("--tables", None, f"names among {', '.join(TABLES)}", unknown)
+    dataset = Dataset.from_manifest(Manifest.load(args.data))
+    if not all(q.is_annotated for q in dataset.vq3d.queries):
+        raise InputError(
+            dataset.vq3d.path or args.data, "3d_annotation_1", "a VQ3D file with ground truth"
+        )
+    model = load_retrieval_model(args.model or DEFAULT_CHECKPOINT, device=args.device)
+    depth_model = None
+    if args.depth_weights is not None:
+        from egoloc.models.depth_net import load_depth_model
+
+        depth_model = load_depth_model(args.depth_weights, device=args.device)
+    result = run_ablations(dataset, model, args.out / "work", PipelineConfig(), tables, depth_model)
+    text = format_tables(result)
+    with atomic_write(args.out / "ablations.md") as f:
+        f.write("# Ablations\n\n" + text)
+    write_json(args.out / "ablations.json", result)
+    print(text)
+    return 0

@@ -1,0 +1,465 @@
+"""The VQ3D pipeline, one clip at a time, every stage cached (DESIGN.md).
+
+For one clip, :func:`run_clip` reads as the paper's method::
+
+    poses     = pose_clip(frames, renderings, ...)   # every frame posed (or not), scan frame
+    responses = score_clip(model, frames, queries)   # one pass: every query's score signal
+    selected  = response.select(peaks)               # the response frames
+    location  = localize_query(selected, poses, depth)  # depth, back-projection, aggregation
+
+and :func:`run_dataset` runs it over a dataset's clips (optionally one shard of them) and
+gathers a :class:`egoloc.data.ego4d.Prediction` per VQ3D query set.
+
+Work folder (``work_dir``)::
+
+    <clip_uid>/sfm/            the pose stage (database, models, poses.npz/json; resumable)
+    <clip_uid>/vq2d_scores.npz the retrieval cache (resumable)
+    <clip_uid>/result.json     the clip's selected frames and locations (rewritten each run;
+                               cheap, so ablations re-run it with other settings)
+
+A clip that fails (no frames, no reconstruction, no registration) is logged and reported in its
+result with a ``failure``; its queries get explicit nulls and the other clips go on.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from egoloc.data.ego4d import (
+    Prediction,
+    QueryKey,
+    VQ2DFile,
+    VQ2DQuery,
+    VQ3DFile,
+    link_vq3d_to_vq2d,
+    load_intrinsics,
+    load_mapping,
+    load_vq2d,
+    load_vq3d,
+)
+from egoloc.data.frames import FrameSource
+from egoloc.data.manifest import Manifest
+from egoloc.errors import EgolocError, InputError
+from egoloc.geometry.camera import Camera
+from egoloc.geometry.clip_poses import pose_clip
+from egoloc.geometry.depth import make_depth_source
+from egoloc.geometry.registration import ReferenceRenderings
+from egoloc.geometry.sfm import ClipPoses, SfMConfig
+from egoloc.retrieval.peaks import PeakConfig
+from egoloc.retrieval.result import QueryResponse
+from egoloc.retrieval.scoring import ScoringConfig, model_identity, score_clip
+from egoloc.utils.io import write_json
+from egoloc.vq3d import LocalizationConfig, QueryLocation, localize_query
+
+if TYPE_CHECKING:
+    from egoloc.models.module import RetrievalModel
+
+log = logging.getLogger("egoloc.pipeline")
+
+RESULT_NAME = "result.json"
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    """Every setting of the VQ3D pipeline (one YAML section each)."""
+
+    sfm: SfMConfig = field(default_factory=SfMConfig)
+    scoring: ScoringConfig = field(default_factory=ScoringConfig)
+    peaks: PeakConfig = field(default_factory=PeakConfig)
+    localization: LocalizationConfig = field(default_factory=LocalizationConfig)
+
+
+@dataclass(frozen=True)
+class Dataset:
+    """A dataset's annotations, frames and scan data, loaded once.
+
+    Attributes:
+        vq2d: the VQ2D annotations (visual crops, query frames, true tracks where known).
+        vq3d: the VQ3D file whose query sets are answered (annotations or a template).
+        links: each VQ3D query with its VQ2D query.
+        frames: where the clip frames are.
+        intrinsics: per scan, per ``(width, height)``: the known camera (empty: self-calibrate).
+        renderings: per scan: its reference renderings (missing: no registration).
+        ground_truth: the synthetic world's ground-truth folder (oracles only), or ``None``.
+    """
+
+    vq2d: VQ2DFile
+    vq3d: VQ3DFile
+    links: list[tuple[Any, VQ2DQuery]]
+    frames: FrameSource
+    intrinsics: dict[str, dict[tuple[int, int], Camera]]
+    renderings: dict[str, ReferenceRenderings]
+    ground_truth: Path | None = None
+
+    @classmethod
+    def from_manifest(cls, manifest: Manifest, vq3d: str | Path | None = None) -> Dataset:
+        """Load a dataset described by a manifest.
+
+        Args:
+            manifest: the dataset.
+            vq3d: the VQ3D file to answer (default: the manifest's annotations, else its
+                template).
+        """
+        target = vq3d or manifest.vq3d or manifest.template
+        if target is None:
+            raise InputError(manifest.root / "manifest.json", "vq3d", "a VQ3D file or template")
+        if manifest.mapping is None:
+            raise InputError(
+                manifest.root / "manifest.json", "mapping", "the VQ2D-to-VQ3D mapping file"
+            )
+        vq2d = load_vq2d(manifest.vq2d)
+        vq3d_file = load_vq3d(target)
+        links = link_vq3d_to_vq2d(vq3d_file, vq2d, load_mapping(manifest.mapping))
+        intrinsics: dict[str, dict[tuple[int, int], Camera]] = {}
+        if manifest.intrinsics is not None:
+            for scan, by_size in load_intrinsics(manifest.intrinsics).items():
+                intrinsics[scan] = {
+                    size: Camera.radial_fisheye(i.f, i.cx, i.cy, i.k1, i.k2, i.width, i.height)
+                    for size, i in by_size.items()
+                }
+        renderings = {
+            scan: ReferenceRenderings.load(
+                r.list_path,
+                r.images_dir,
+                None if r.camera is None else Camera.from_dict(r.camera, f"renderings of {scan}"),
+            )
+            for scan, r in manifest.renderings.items()
+        }
+        return cls(
+            vq2d, vq3d_file, links, manifest.frames, intrinsics, renderings, manifest.ground_truth
+        )
+
+    def clips(self) -> list[str]:
+        """The clips with at least one VQ3D query to answer, sorted."""
+        return sorted({q3.key.clip_uid for q3, _ in self.links})
+
+
+@dataclass
+class ClipResult:
+    """What one clip produced.
+
+    Attributes:
+        clip_uid: the clip.
+        locations: per VQ2D query key, its location (nulls with a reason where none).
+        responses: per VQ2D query key, its score signal and selected frames.
+        poses: the clip's poses (``None`` when the clip failed before the pose stage).
+        failure: why the clip failed, in words, else ``None``.
+        timings: seconds per stage.
+    """
+
+    clip_uid: str
+    locations: dict[QueryKey, QueryLocation]
+    responses: dict[QueryKey, QueryResponse]
+    poses: ClipPoses | None
+    failure: str | None
+    timings: dict[str, float]
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "clip_uid": self.clip_uid,
+            "failure": self.failure,
+            "timings": self.timings,
+            "poses": None if self.poses is None else self.poses.summary(),
+            "queries": [
+                {
+                    "annotation_index": key.annotation_index,
+                    "qset_id": key.qset_id,
+                    "selected": [s._asdict() for s in self.responses[key].selected]
+                    if key in self.responses
+                    else [],
+                    **loc.to_json(),
+                }
+                for key, loc in self.locations.items()
+            ],
+        }
+
+
+def clip_frames(frames: FrameSource, clip_uid: str) -> list[tuple[int, Path]]:
+    """``(frame number, path)`` of every frame of a clip on disk; :class:`InputError` if none."""
+    numbers = frames.frame_numbers(clip_uid)
+    if not numbers:
+        raise InputError(frames.path(clip_uid, 0).parent, None, f"the frames of clip {clip_uid}")
+    return [(n, frames.path(clip_uid, n)) for n in numbers]
+
+
+def true_depth_context(
+    ground_truth: Path | None, clip_uid: str, query: VQ2DQuery
+) -> dict[str, Any]:
+    """Depth-source settings that only the synthetic world can give (the ``true`` oracle)."""
+    if ground_truth is None:
+        return {}
+    from egoloc.data.synthetic.truth import load_clip_truth, query_object
+
+    truth = load_clip_truth(ground_truth.parent, clip_uid)
+    return {
+        "depth_fn": truth.depth,
+        "ids_fn": truth.ids,
+        "object_id": query_object(ground_truth.parent, query.key),
+    }
+
+
+def run_clip(
+    dataset: Dataset,
+    clip_uid: str,
+    model: RetrievalModel,
+    work_dir: str | Path,
+    config: PipelineConfig,
+    *,
+    model_id: str | None = None,
+    depth_model: Any = None,
+) -> ClipResult:
+    """Run every stage on one clip and localise each of its VQ3D queries.
+
+    Args:
+        dataset: the loaded dataset.
+        clip_uid: the clip.
+        model: the retrieval model (frozen detector + Siamese head).
+        work_dir: the run's work folder (this clip's caches go to ``work_dir/clip_uid``).
+        config: the pipeline settings.
+        model_id: the model's identity for the retrieval cache (computed when ``None``).
+        depth_model: a loaded depth network, for ``localization.depth == "network"``.
+
+    Returns:
+        The clip's result, also written to ``work_dir/clip_uid/result.json``.
+    """
+    clip_dir = Path(work_dir) / clip_uid
+    links = [(q3, q2) for q3, q2 in dataset.links if q3.key.clip_uid == clip_uid]
+    queries = list({q2.key: q2 for _, q2 in links}.values())
+    timings: dict[str, float] = {}
+    poses: ClipPoses | None = None
+    responses: dict[QueryKey, QueryResponse] = {}
+    try:
+        frames = clip_frames(dataset.frames, clip_uid)
+        scan = links[0][0].scan_uid
+        t = time.perf_counter()
+        camera = _known_camera(dataset, scan, frames[0][1])
+        poses = pose_clip(
+            frames, dataset.renderings.get(scan), clip_dir / "sfm", config.sfm, camera
+        )
+        timings["poses"] = time.perf_counter() - t
+        t = time.perf_counter()
+        scored = score_clip(
+            model,
+            dataset.frames,
+            clip_uid,
+            queries,
+            config.scoring,
+            cache_dir=work_dir,
+            model_id=model_id,
+        )
+        timings["retrieval"] = time.perf_counter() - t
+        for q2, r in zip(queries, scored, strict=True):
+            track = np.array([b.frame_number for b in q2.response_track], dtype=np.int64)
+            responses[q2.key] = r.select(config.peaks, true_frames=track if track.size else None)
+        failure = poses.failure if not poses.registered else None
+    except EgolocError as e:
+        log.error("clip %s failed: %s", clip_uid, e)
+        failure = str(e)
+
+    t = time.perf_counter()
+    locations: dict[QueryKey, QueryLocation] = {}
+    for q2 in queries:
+        response = responses.get(q2.key)
+        if poses is None or response is None:
+            locations[q2.key] = QueryLocation(None, None, None, "reconstruction", reason=failure)
+            continue
+        locations[q2.key] = _localize(dataset, clip_uid, q2, response, poses, config, depth_model)
+    timings["localization"] = time.perf_counter() - t
+    result = ClipResult(clip_uid, locations, responses, poses, failure, timings)
+    write_json(clip_dir / RESULT_NAME, result.to_json())
+    return result
+
+
+def _known_camera(dataset: Dataset, scan: str, first_frame: Path) -> Camera | None:
+    """The scan's intrinsics at the frames' resolution, if the dataset gives them."""
+    by_size = dataset.intrinsics.get(scan)
+    if not by_size:
+        return None
+    import cv2
+
+    image = cv2.imread(str(first_frame), cv2.IMREAD_UNCHANGED)
+    if image is None:
+        raise InputError(first_frame, None, "a readable image file")
+    h, w = image.shape[:2]
+    if (w, h) in by_size:
+        return by_size[(w, h)]
+    # another resolution of the same camera: rescale the closest aspect ratio
+    (sw, sh), cam = min(by_size.items(), key=lambda kv: abs(kv[0][0] / kv[0][1] - w / h))
+    log.info("scan %s: intrinsics for %dx%d rescaled from %dx%d", scan, w, h, sw, sh)
+    return cam.scaled(w, h)
+
+
+def _localize(
+    dataset: Dataset,
+    clip_uid: str,
+    query: VQ2DQuery,
+    response: QueryResponse,
+    poses: ClipPoses,
+    config: PipelineConfig,
+    depth_model: Any,
+) -> QueryLocation:
+    loc_conf = config.localization
+    depth = None
+    read_image: Callable[[int], np.ndarray] | None = None
+    if loc_conf.method == "backproject":
+        ctx: dict[str, Any] = {"clip_poses": poses, "model": depth_model, **loc_conf.depth_settings}
+        if "true" in loc_conf.depth:
+            ctx.update(true_depth_context(dataset.ground_truth, clip_uid, query))
+        depth = make_depth_source(loc_conf.depth, **ctx)
+        if "network" in loc_conf.depth:
+            read_image = lambda frame: dataset.frames.read(clip_uid, frame)  # noqa: E731
+    return localize_query(response, poses, depth, loc_conf, read_image)
+
+
+def predictions_for(dataset: Dataset, results: Sequence[ClipResult]) -> dict[QueryKey, Prediction]:
+    """One prediction per answered VQ3D query set (keys of the VQ3D file).
+
+    A world point is only a prediction in the scan frame when the clip was registered; a clip
+    left in reconstruction units gives nulls (its answer would be in no frame the benchmark
+    knows).
+    """
+    by_key = {key: loc for r in results for key, loc in r.locations.items()}
+    out: dict[QueryKey, Prediction] = {}
+    for q3, q2 in dataset.links:
+        loc = by_key.get(q2.key)
+        if loc is None:
+            continue
+        if loc.units != "metres" or loc.world is None:
+            out[q3.key] = Prediction()
+            continue
+        out[q3.key] = Prediction(world=loc.world, query=loc.query, query_pose=loc.query_pose)
+    return out
+
+
+def run_dataset(
+    dataset: Dataset,
+    model: RetrievalModel,
+    work_dir: str | Path,
+    config: PipelineConfig,
+    *,
+    clips: Sequence[str] | None = None,
+    depth_model: Any = None,
+    progress: Callable[[Sequence[str]], Any] | None = None,
+) -> list[ClipResult]:
+    """Run :func:`run_clip` over clips (default: all the dataset's clips).
+
+    Args:
+        progress: wraps the clip list for a progress bar (e.g. ``tqdm``), optional.
+    """
+    clips = list(dataset.clips() if clips is None else clips)
+    model_id = model_identity(model)
+    results = []
+    for clip_uid in progress(clips) if progress else clips:
+        results.append(
+            run_clip(
+                dataset,
+                clip_uid,
+                model,
+                work_dir,
+                config,
+                model_id=model_id,
+                depth_model=depth_model,
+            )
+        )
+    return results
+
+
+def shard(clips: Sequence[str], num_shards: int, shard_index: int) -> list[str]:
+    """The clips of one shard: every ``num_shards``-th clip of the sorted list."""
+    if num_shards < 1 or not 0 <= shard_index < num_shards:
+        raise InputError(
+            "--shard-index", None, f"0 <= shard_index < num_shards ({num_shards})", shard_index
+        )
+    return sorted(clips)[shard_index::num_shards]
+
+
+def config_to_json(config: PipelineConfig) -> dict[str, Any]:
+    """The settings as JSON (for reports and the run's record)."""
+    return asdict(config)
+
+
+SHARD_FORMAT = "egoloc-vq3d-shard"
+
+
+def shard_path(out_dir: str | Path, num_shards: int, shard_index: int) -> Path:
+    """Where shard ``shard_index`` of ``num_shards`` keeps its predictions."""
+    return Path(out_dir) / "shards" / f"shard-{shard_index:03d}-of-{num_shards:03d}.json"
+
+
+def save_shard(
+    path: str | Path,
+    predictions: dict[QueryKey, Prediction],
+    results: Sequence[ClipResult],
+    settings: dict[str, Any],
+) -> None:
+    """Write one shard's predictions and clip outcomes atomically."""
+    write_json(
+        path,
+        {
+            "format": SHARD_FORMAT,
+            "version": 1,
+            "settings": settings,
+            "clips": {r.clip_uid: {"failure": r.failure, "timings": r.timings} for r in results},
+            "predictions": [
+                {
+                    "clip_uid": k.clip_uid,
+                    "annotation_index": k.annotation_index,
+                    "qset_id": k.qset_id,
+                    **p.to_ego4d(),
+                }
+                for k, p in predictions.items()
+            ],
+        },
+    )
+
+
+def merge_shards(
+    out_dir: str | Path, num_shards: int
+) -> tuple[dict[QueryKey, Prediction], dict[str, dict[str, Any]], list[int]]:
+    """Gather every shard's predictions.
+
+    Returns:
+        ``(predictions, clips, missing)``: the predictions by VQ3D key, each clip's failure and
+        timings, and the indices of the shards whose file does not exist yet.
+
+    Raises:
+        InputError: a shard file that is malformed or was made with other settings than the
+            first one.
+    """
+    from egoloc.utils.io import read_json
+
+    predictions: dict[QueryKey, Prediction] = {}
+    clips: dict[str, dict[str, Any]] = {}
+    missing: list[int] = []
+    settings = None
+    for i in range(num_shards):
+        path = shard_path(out_dir, num_shards, i)
+        if not path.is_file():
+            missing.append(i)
+            continue
+        data = read_json(path)
+        if not isinstance(data, dict) or data.get("format") != SHARD_FORMAT:
+            raise InputError(path, "format", f'"{SHARD_FORMAT}"')
+        if settings is None:
+            settings = data.get("settings")
+        elif data.get("settings") != settings:
+            raise InputError(path, "settings", "the same settings as the other shards")
+        clips.update(data.get("clips", {}))
+        for j, p in enumerate(data.get("predictions", [])):
+            try:
+                key = QueryKey(str(p["clip_uid"]), int(p["annotation_index"]), str(p["qset_id"]))
+                predictions[key] = Prediction(
+                    world=p.get("pred_3d_vec_world"),
+                    query=p.get("pred_3d_vec_query_frame"),
+                    query_pose=p.get("query_frame_pose"),
+                )
+            except (KeyError, TypeError, ValueError) as e:
+                raise InputError(path, f"predictions[{j}]", "a prediction record", str(e)) from None
+    return predictions, clips, missing

@@ -1,0 +1,227 @@
+"""VQ3D inference: a dataset and a trained model in, a challenge submission (and metrics) out.
+
+    python infer.py                                    # the embedded default (see below)
+    python infer.py --data DIR --out OUT               # a dataset folder with a manifest.json
+    python infer.py --config configs/infer_paper.yaml --data DIR --out OUT
+    python infer.py --data DIR --out OUT --num_shards 8 --shard_index 3   # one shard of a job array
+    python infer.py --data DIR --out OUT --num_shards 8 --merge true      # gather the shards
+
+With no ``--data`` it runs the embedded default: a small synthetic world is generated once
+under ``OUT/world`` and answered with the retrieval model the package ships; the metric table
+is printed. Into ``OUT`` it writes ``predictions.json`` (the answered VQ3D file filled in the
+submission format), ``metrics.json`` (the official metrics, when that file has ground truth),
+``report.md`` with its plots, and ``work/`` (per-clip caches: an interrupted run resumes where
+it stopped). A run that lacks shards never writes ``predictions.json``: it writes
+``predictions.partial.json`` and names what is missing.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from tqdm.auto import tqdm
+
+from egoloc.cli import setup_logging
+from egoloc.data.ego4d import fill_vq3d_template
+from egoloc.data.manifest import Manifest
+from egoloc.errors import EgolocError
+from egoloc.evaluation import evaluate
+from egoloc.pipeline import (
+    ClipResult,
+    Dataset,
+    PipelineConfig,
+    config_to_json,
+    merge_shards,
+    predictions_for,
+    run_dataset,
+    save_shard,
+    shard,
+    shard_path,
+)
+
+log = logging.getLogger("egoloc.infer")
+
+DEFAULT_OUT = Path("outputs/default")
+# the embedded default's world: small enough for a 2-core machine in a few minutes
+DEFAULT_WORLD = {
+    "scenes": 2,
+    "clips_per_scene": 1,
+    "frames": 120,
+    "queries_per_clip": 3,
+    "difficulty": "easy",
+    "size": (320, 240),
+}
+
+
+def default_world(out: Path, seed: int) -> Path:
+    """Make (once) the embedded default's synthetic world under ``out/world``."""
+    from egoloc.data.synthetic.export import WorldSettings, generate_world
+
+    folder = out / "world"
+    if (folder / "manifest.json").is_file():
+        return folder
+    log.info("making the embedded default's synthetic world in %s", folder)
+    generate_world(folder, seed, WorldSettings(**DEFAULT_WORLD))
+    return folder
+
+
+def main(
+    data: Path | None = None,
+    out: Path = DEFAULT_OUT,
+    model: Path | None = None,
+    vq3d: Path | None = None,
+    pipeline: PipelineConfig = PipelineConfig(),  # noqa: B008 (a frozen dataclass)
+    num_shards: int = 1,
+    shard_index: int = 0,
+    merge: bool = False,
+    device: str = "cpu",
+    depth_weights: Path | None = None,
+    report: bool = True,
+    world_seed: int = 0,
+) -> dict[str, Any]:
+    """Answer a dataset's VQ3D queries.
+
+    Args:
+        data: the dataset folder (or its ``manifest.json``); ``None``: the embedded default,
+            a synthetic world made under ``out/world``.
+        out: the output folder.
+        model: the retrieval checkpoint (default: the synthetic model shipped in the package).
+        vq3d: the VQ3D file to answer (default: the dataset's annotations, else its template).
+        pipeline: the pipeline settings (sections ``sfm``, ``scoring``, ``peaks``,
+            ``localization``).
+        num_shards: split the clips into this many shards (for a cluster's job array).
+        shard_index: the shard this run answers (``0 <= shard_index < num_shards``).
+        merge: only gather the shards' predictions into ``predictions.json``.
+        device: ``cpu`` or ``cuda``.
+        depth_weights: the depth network checkpoint, for ``localization.depth: network``.
+        report: write ``report.md`` with tables and plots (single-shard runs).
+        world_seed: the seed of the embedded default's synthetic world.
+
+    Returns:
+        ``{"table", "metrics", "complete", "out", ...}``.
+    """
+    out = Path(out)
+    if data is None:
+        data = default_world(out, world_seed)
+    manifest = Manifest.load(data)
+    dataset = Dataset.from_manifest(manifest, vq3d)
+    settings = {"pipeline": config_to_json(pipeline), "model": str(model), "vq3d": str(vq3d)}
+    if not merge:
+        results = _infer_shard(
+            dataset, out, model, pipeline, num_shards, shard_index, device, depth_weights, settings
+        )
+        if num_shards == 1:
+            summary = _merge(dataset, out, num_shards)
+            if report:
+                from egoloc.report_vq3d import write_report
+
+                table = summary.get("metrics_table")
+                summary["report"] = str(write_report(out, dataset, results, pipeline, table))
+            return summary
+        done = shard_path(out, num_shards, shard_index)
+        return {
+            "out": str(out),
+            "complete": True,
+            "shard": str(done),
+            "table": f"shard {shard_index} of {num_shards} written to {done}; "
+            f"run again with --merge true once every shard has run",
+        }
+    return _merge(dataset, out, num_shards)
+
+
+def _infer_shard(
+    dataset: Dataset,
+    out: Path,
+    model_path: Path | None,
+    config: PipelineConfig,
+    num_shards: int,
+    shard_index: int,
+    device: str,
+    depth_weights: Path | None,
+    settings: dict[str, Any],
+) -> list[ClipResult]:
+    from egoloc.models.module import DEFAULT_CHECKPOINT, load_retrieval_model
+
+    clips = shard(dataset.clips(), num_shards, shard_index)
+    model = load_retrieval_model(model_path or DEFAULT_CHECKPOINT, device=device)
+    depth_model = None
+    if "network" in config.localization.depth and config.localization.method == "backproject":
+        from egoloc.models.depth_net import load_depth_model
+
+        depth_model = load_depth_model(depth_weights, device=device)
+    log.info("shard %d of %d: %d clips", shard_index, num_shards, len(clips))
+    results = run_dataset(
+        dataset,
+        model,
+        out / "work",
+        config,
+        clips=clips,
+        depth_model=depth_model,
+        progress=lambda c: tqdm(c, desc="clips", unit="clip"),
+    )
+    save_shard(
+        shard_path(out, num_shards, shard_index),
+        predictions_for(dataset, results),
+        results,
+        settings,
+    )
+    return results
+
+
+def _merge(dataset: Dataset, out: Path, num_shards: int) -> dict[str, Any]:
+    predictions, clips, missing = merge_shards(out, num_shards)
+    complete = not missing
+    target = out / ("predictions.json" if complete else "predictions.partial.json")
+    fill_vq3d_template(dataset.vq3d, predictions, target)
+    failed = {c: v["failure"] for c, v in clips.items() if v.get("failure")}
+    summary: dict[str, Any] = {
+        "out": str(out),
+        "complete": complete,
+        "missing_shards": missing,
+        "failed_clips": failed,
+        "predictions": str(target),
+    }
+    lines = []
+    if missing:
+        lines.append(
+            f"INCOMPLETE: shards {missing} of {num_shards} have not run; "
+            f"wrote {target.name}, not predictions.json"
+        )
+    if dataset.vq3d.queries and all(q.is_annotated for q in dataset.vq3d.queries) and complete:
+        from egoloc.utils.io import write_json
+
+        result = evaluate(dataset.vq3d, target)
+        write_json(out / "metrics.json", result.metrics)
+        summary["metrics"] = result.metrics
+        summary["metrics_table"] = result.format_table()
+        lines.append(summary["metrics_table"])
+    else:
+        lines.append(f"{len(predictions)} query sets answered (no ground truth to score)")
+    for clip, why in sorted(failed.items()):
+        lines.append(f"clip {clip}: {why}")
+    summary["table"] = "\n".join(lines)
+    return summary
+
+
+def cli(argv: list[str] | None = None) -> int:
+    """The command line: jsonargparse over :func:`main`; user errors as one line, exit 2."""
+    from jsonargparse import CLI
+
+    setup_logging()
+    t = time.perf_counter()
+    try:
+        summary = CLI(main, args=argv, as_positional=False)
+    except EgolocError as e:
+        print(f"infer.py: error: {e}", file=sys.stderr)
+        return 2
+    print(summary["table"])
+    print(f"outputs in {summary['out']} ({time.perf_counter() - t:.0f} s)")
+    return 0 if summary["complete"] else 1
+
+
+if __name__ == "__main__":
+    sys.exit(cli())
