@@ -1,0 +1,353 @@
+"""``egoloc locate``: words, confidence, parsing, bad inputs (fast) and one synthetic clip end to
+end (slow)."""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from egoloc.cli import main
+from egoloc.data.video import write_video
+from egoloc.geometry.camera import Camera
+from egoloc.locate import (
+    EXIT_BAD_INPUT,
+    EXIT_NO_RECONSTRUCTION,
+    LocateConfig,
+    LocateError,
+    confidence,
+    confidence_level,
+    describe_direction,
+    format_time,
+    load_intrinsics,
+    load_query_photo,
+    locate,
+    model_info,
+    parse_box,
+    parse_time,
+)
+from egoloc.utils.io import write_json
+
+# ------------------------------------------------------------------------------ words
+
+
+def test_direction_words_of_hand_picked_vectors():
+    assert describe_direction([0, 0, 2], "metres") == "2.00 m straight ahead, at eye level"
+    # 15.5 degrees left, 17.8 degrees down
+    v = [-0.5, 0.6, 1.8]
+    assert describe_direction(v, "metres") == "1.96 m ahead, slightly to your left, below eye level"
+    assert describe_direction([1, 0, 1], "metres").startswith("1.41 m ahead and to your right")
+    assert (
+        describe_direction([1, 0, 0], "reconstruction") == "1.00 units to your right, at eye level"
+    )
+    assert describe_direction([-1, -0.5, -1], "metres").endswith(
+        "behind you, to your left, above eye level"
+    )
+    assert describe_direction([0.05, 0, -1], "metres") == "1.00 m behind you, at eye level"
+    assert describe_direction([0, -3, 0.1], "metres") == "3.00 m above you"
+    assert describe_direction([0, 3, 0.1], "metres") == "3.00 m below you"
+
+
+def test_direction_words_use_the_world_vertical():
+    # a camera pitched 40 degrees down sees the object at its image centre: the object is
+    # ahead and below eye level, not "at eye level"
+    a = math.radians(40)
+    up_cam = [0.0, -math.cos(a), -math.sin(a)]
+    assert (
+        describe_direction([0, 0, 1], "metres", up_cam) == "1.00 m straight ahead, below eye level"
+    )
+    # a camera rolled 90 degrees (phone held sideways, no rotation tag): camera +x is down
+    rolled_up = [-1.0, 0.0, 0.0]
+    assert describe_direction([0, -1, 1], "metres", rolled_up).startswith(
+        "1.41 m ahead and to your"
+    )
+
+
+# ------------------------------------------------------------------------------ confidence
+
+
+def test_confidence_known_answer():
+    value, terms = confidence([0.8, 0.6], [200, 50], 100)
+    assert terms == pytest.approx({"score": 0.7, "views": 0.875, "pose": 1.0})
+    assert value == pytest.approx(0.6125)
+    value, terms = confidence([0.9], [30], 20)  # one view on weak poses
+    assert terms == pytest.approx({"score": 0.9, "views": 0.75, "pose": 0.25})
+    assert value == pytest.approx(0.16875)
+    assert confidence([], [], 100)[0] == 0.0
+
+
+def test_confidence_levels():
+    assert [confidence_level(v) for v in (0.0, 0.29, 0.3, 0.59, 0.6, 1.0)] == [
+        "low", "low", "medium", "medium", "high", "high",
+    ]  # fmt: skip
+
+
+# ------------------------------------------------------------------------------ parsing
+
+
+def test_times_and_boxes():
+    assert parse_time("12.5") == 12.5 and parse_time("12s") == 12.0
+    assert parse_time("1:05") == 65 and parse_time("1:02:03.5") == 3723.5
+    assert format_time(75.44) == "1:15.4" and format_time(3725) == "1:02:05.0"
+    np.testing.assert_array_equal(parse_box("1,2,30.5,40"), [1, 2, 30.5, 40])
+    for bad in ("a,b,c,d", "1,2,3", "5,5,4,9", "1,2,3,nan"):
+        with pytest.raises(LocateError, match="--query-box") as e:
+            parse_box(bad)
+        assert e.value.exit_code == EXIT_BAD_INPUT
+    with pytest.raises(LocateError, match="not a time"):
+        parse_time("noon")
+
+
+# ------------------------------------------------------------------------------ query photo
+
+
+def _textured(h: int, w: int, seed: int = 0) -> np.ndarray:
+    return np.random.default_rng(seed).integers(0, 256, (h, w, 3), dtype=np.uint8)
+
+
+def _write(path, rgb):
+    cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    return path
+
+
+def test_query_photo_and_box(tmp_path):
+    photo = _textured(60, 80)
+    path = _write(tmp_path / "q.png", photo)
+    np.testing.assert_array_equal(load_query_photo(path), photo)
+    np.testing.assert_array_equal(load_query_photo(path, [10, 5, 50, 45.5]), photo[5:46, 10:50])
+    # a box reaching outside is clipped to the photo
+    assert load_query_photo(path, [-20, -20, 40, 30]).shape == (30, 40, 3)
+
+
+@pytest.mark.parametrize(
+    "make, box, match",
+    [
+        (lambda p: p, None, "does not exist"),
+        (lambda p: p.write_text("not an image") and p, None, "not an image I can read"),
+        (lambda p: _write(p, _textured(10, 80)), None, "only 80x10 pixels"),
+        (lambda p: _write(p, np.full((60, 80, 3), 128, np.uint8)), None, "blank"),
+        (lambda p: _write(p, _textured(60, 80)), [100, 100, 200, 200], "outside"),
+        (lambda p: _write(p, _textured(60, 80)), [0, 0, 10, 60], "box in the photo is only"),
+    ],
+)
+def test_bad_query_photos(tmp_path, make, box, match):
+    path = make(tmp_path / "q.jpg")
+    with pytest.raises(LocateError, match=match) as e:
+        load_query_photo(path, box)
+    assert e.value.exit_code == EXIT_BAD_INPUT and e.value.advice
+
+
+def test_intrinsics_file(tmp_path):
+    cam = Camera.radial_fisheye(400.0, 320.0, 240.0, 0.05, 0.0, 640, 480)
+    write_json(tmp_path / "cam.json", cam.to_dict())
+    assert load_intrinsics(tmp_path / "cam.json", 640, 480) == cam
+    half = load_intrinsics(tmp_path / "cam.json", 320, 240)
+    np.testing.assert_allclose(half.params, [200.0, 160.0, 120.0, 0.05, 0.0])
+    with pytest.raises(LocateError, match="frames are 240x320") as e:
+        load_intrinsics(tmp_path / "cam.json", 240, 320)  # a portrait video
+    assert e.value.exit_code == EXIT_BAD_INPUT
+    write_json(tmp_path / "bad.json", {"model": "PINHOLE", "width": 640})
+    with pytest.raises(LocateError, match="not a camera I can read"):
+        load_intrinsics(tmp_path / "bad.json", 640, 480)
+
+
+def test_model_info_tells_a_synthetic_model_from_others(tmp_path):
+    import torch
+
+    cases = {
+        "rec.pt": ({"egoloc": {"trained_on": "synthetic-0-medium"}}, True),
+        "ego.pt": ({"egoloc": {"trained_on": ["synthetic-0-medium", "ego4d-vq2d-train"]}}, False),
+        "asset.pt": (
+            {"hyper_parameters": {"detector": {"weights": "asset:detector_synthetic.pt"}}},
+            True,
+        ),
+        "coco.pt": ({"hyper_parameters": {"detector": {"weights": "coco"}}}, False),
+    }
+    for name, (data, synthetic) in cases.items():
+        torch.save(data, tmp_path / name)
+        info = model_info(tmp_path / name)
+        assert info.synthetic_only is synthetic, name
+        assert (info.warning() is not None) is synthetic
+    assert model_info(tmp_path / "ego.pt").trained_on == "synthetic-0-medium, ego4d-vq2d-train"
+    assert model_info(tmp_path / "coco.pt").trained_on.startswith("unknown")
+    assert "train.py on Ego4D VQ2D" in model_info(tmp_path / "rec.pt").warning()
+
+
+# ------------------------------------------------------------------------------ bad input, CLI
+
+
+@pytest.fixture
+def photo(tmp_path):
+    return _write(tmp_path / "keys.png", _textured(64, 64))
+
+
+@pytest.fixture(autouse=True)
+def _drop_cli_log_handlers():
+    """The CLI adds a stderr handler to the "egoloc" logger; captured stderr is closed after
+    each test, so the handler goes with it."""
+    logger = logging.getLogger("egoloc")
+    before = list(logger.handlers)
+    yield
+    for handler in [h for h in logger.handlers if h not in before]:
+        logger.removeHandler(handler)
+
+
+def _run(capsys, *args):
+    code = main(["locate", *map(str, args)])
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    return code, err
+
+
+def test_cli_not_a_video(tmp_path, photo, capsys):
+    bad = tmp_path / "holiday.mp4"
+    bad.write_bytes(b"\x00\x01garbage" * 100)
+    code, err = _run(capsys, "--video", bad, "--query", photo, "--out", tmp_path / "o")
+    assert code == EXIT_BAD_INPUT
+    assert "holiday.mp4 is not a video I can read" in err and "What to try" in err
+
+
+def test_cli_missing_video_and_unreadable_photo(tmp_path, photo, capsys):
+    code, err = _run(capsys, "--video", tmp_path / "nope.mp4", "--query", photo)
+    assert code == EXIT_BAD_INPUT and "does not exist" in err
+    broken = tmp_path / "keys.jpg"
+    broken.write_bytes(b"\xff\xd8 not really a jpeg")
+    code, err = _run(capsys, "--video", tmp_path / "nope.mp4", "--query", broken)
+    assert code == EXIT_BAD_INPUT and "not an image I can read" in err
+
+
+def test_cli_tiny_photo_and_bad_box(tmp_path, capsys):
+    tiny = _write(tmp_path / "tiny.png", _textured(10, 10))
+    code, err = _run(capsys, "--video", tmp_path / "v.mp4", "--query", tiny)
+    assert code == EXIT_BAD_INPUT and "too small" in err
+    big = _write(tmp_path / "big.png", _textured(64, 64))
+    code, err = _run(capsys, "--video", tmp_path / "v.mp4", "--query", big, "--query-box", "1,2")
+    assert code == EXIT_BAD_INPUT and "--query-box" in err
+
+
+def test_cli_video_too_short(tmp_path, photo, capsys):
+    video = write_video([_textured(64, 96, i) for i in range(10)], tmp_path / "short.mp4", fps=5)
+    code, err = _run(capsys, "--video", video, "--query", photo, "--out", tmp_path / "o")
+    assert code == EXIT_NO_RECONSTRUCTION
+    assert "too short" in err and "10 frames" in err and "Record a longer video" in err
+
+
+def test_cli_video_too_dark(tmp_path, photo, capsys):
+    frames = [(_textured(64, 96, i) // 25).astype(np.uint8) for i in range(20)]
+    video = write_video(frames, tmp_path / "night.mp4", fps=5)
+    code, err = _run(capsys, "--video", video, "--query", photo, "--out", tmp_path / "o")
+    assert code == EXIT_NO_RECONSTRUCTION and "too dark" in err and "lights" in err
+
+
+def test_at_and_at_frame_exclude_each_other(tmp_path, photo):
+    with pytest.raises(LocateError, match="Both --at and --at-frame"):
+        locate(tmp_path / "v.mp4", photo, tmp_path / "o", at_seconds=1.0, at_frame=3)
+
+
+def test_query_time_outside_the_video(tmp_path, photo):
+    video = write_video([_textured(64, 96, i) for i in range(20)], tmp_path / "v.mp4", fps=5)
+    with pytest.raises(
+        LocateError, match=r"frame 99 is not in the video.*to 0:03\.8 \(frame 19\)"
+    ) as e:
+        locate(video, photo, tmp_path / "o", LocateConfig(progress=False), at_frame=99)
+    assert e.value.source == "--at-frame"
+    with pytest.raises(LocateError, match="time 60.0 is not in the video"):
+        locate(video, photo, tmp_path / "o", LocateConfig(progress=False), at_seconds=60.0)
+
+
+def test_cli_static_video_cannot_be_reconstructed(tmp_path, photo, capsys):
+    """A camera that never moves: no parallax, no reconstruction (about 2 s)."""
+    still = _textured(120, 160)
+    video = write_video([still] * 30, tmp_path / "tripod.mp4", fps=5)
+    code, err = _run(capsys, "--video", video, "--query", photo, "--out", tmp_path / "o")
+    assert code == EXIT_NO_RECONSTRUCTION
+    assert "could not be reconstructed" in err and "Move the camera" in err
+
+
+# ------------------------------------------------------------------------------ report
+
+
+def _scene(tmp_path):
+    """A hand-made clip: 12 frames of a camera sliding sideways past an object 3 m ahead, the
+    decoded video, exact poses and sparse points, and the object's score signal."""
+    from egoloc.data.video import decode_video
+    from egoloc.geometry.clip_poses import ClipPoses
+    from egoloc.geometry.localize import to_camera_frame
+    from egoloc.geometry.pose import look_at
+    from egoloc.retrieval.result import QueryResponse
+
+    n, camera = 12, Camera.pinhole(80.0, 80.0, 48.0, 32.0, 96, 64)
+    video = write_video([_textured(64, 96, i) for i in range(n)], tmp_path / "v.mp4", fps=5)
+    clip = decode_video(video, tmp_path / "frames", progress=False)
+    eyes = np.stack([np.linspace(0, 1.1, n), np.zeros(n), np.zeros(n)], 1)
+    T = look_at(eyes, eyes + [0.0, 0.0, 1.0], np.array([0.0, -1.0, 0.0]))
+    rng = np.random.default_rng(0)
+    points = rng.uniform([-2, -1, 2], [3, 1, 5], (300, 3))
+    poses = ClipPoses.unposed(range(n), camera)
+    pixels, ids, offsets = [], [], [0]
+    for i in range(n):
+        px = camera.project(to_camera_frame(points, T[i]))
+        seen = np.flatnonzero(camera.in_image(px))
+        pixels.append(px[seen])
+        ids.append(seen)
+        offsets.append(offsets[-1] + seen.size)
+    poses.T_world_cam[:] = T
+    poses.source[:] = "mapper"
+    poses.num_inliers[:] = 150
+    poses.model_id[:] = 0
+    poses.points3d, poses.point_model_id = points, np.zeros(len(points), np.int64)
+    poses.obs_offsets = np.array(offsets)
+    poses.obs_pixels, poses.obs_point_ids = np.concatenate(pixels), np.concatenate(ids)
+    target = np.array([0.5, 0.2, 3.0])
+    centres = camera.project(to_camera_frame(target, T[: n - 1]))
+    boxes = np.concatenate([centres - 4, centres + 4], 1)
+    scores = np.r_[np.full(5, 0.05), np.full(6, 0.8)]
+    response = QueryResponse("video", 0, "1", n - 1, np.arange(n - 1), scores, boxes)
+    return clip, poses, response, target
+
+
+def test_report_of_a_found_object(tmp_path):
+    from egoloc.locate import ModelInfo, assemble_answer, write_report
+    from egoloc.report import MARKER_COLORS, read_ply
+    from egoloc.vq3d import LocalizationConfig, localize_query
+
+    clip, poses, response, target = _scene(tmp_path)
+    config = LocateConfig()
+    response = response.select(config.pipeline.peaks)
+    location = localize_query(response, poses, None, LocalizationConfig(method="triangulate"))
+    np.testing.assert_allclose(location.world, target, atol=1e-6)
+    info = ModelInfo(tmp_path / "m.pt", "synthetic-0-easy", True)
+    answer = assemble_answer(clip, poses, response, location, 11, 11, None, info, [], tmp_path)
+    assert answer.found and answer.frames_used == tuple(range(5, 11))
+    assert answer.direction.startswith(f"{np.linalg.norm(target - [1.1, 0, 0]):.2f} units ahead")
+    page = write_report(
+        answer, clip, poses, response, location, _textured(40, 30), tmp_path, config
+    )
+    html = page.read_text()
+    assert answer.headline() in html and "the object circled" in html
+    assert html.count('src="response_') == 6 + 1  # the gallery and the best view
+    cloud, rgb = read_ply(tmp_path / "scene.ply")
+    red = np.all(rgb == MARKER_COLORS["object"], axis=1)
+    np.testing.assert_allclose(cloud[red].mean(0), target, atol=0.05)
+    np.testing.assert_allclose(cloud[: len(poses.points3d)], poses.points3d, atol=1e-5)
+
+
+def test_report_of_an_object_not_found(tmp_path):
+    from egoloc.locate import ModelInfo, assemble_answer, write_report
+    from egoloc.retrieval.peaks import PeakConfig
+
+    clip, poses, response, _ = _scene(tmp_path)
+    config = LocateConfig()
+    response = response.select(PeakConfig(score_threshold=0.9))  # nothing scores that high
+    info = ModelInfo(tmp_path / "m.pt", "ego4d", False)
+    answer = assemble_answer(clip, poses, response, None, 11, 11, None, info, [], tmp_path)
+    assert not answer.found and answer.exit_code == 4
+    assert "best score 0.80" in answer.reason
+    html = write_report(answer, clip, poses, response, None, _textured(40, 30), tmp_path, config)
+    text = html.read_text()
+    assert 'class="headline failed"' in text and "Not found" in text
+    assert "synthetic world" not in text and "circled" not in text
+    assert (tmp_path / "scene.ply").is_file() and (tmp_path / "map.png").is_file()
