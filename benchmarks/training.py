@@ -10,7 +10,10 @@
 2. Measures head-training throughput (samples/s, optimiser steps included) on those scenes'
    samples with the model's settings, once reading the feature cache and once running the
    frozen detector in every step, and the time and size of filling the cache.
-3. Reports the recorded training times of the shipped detector and head.
+3. Measures what the head's size costs: milliseconds per RoI of a training step (forward and
+   backward through the residual blocks and MLP) for block widths C and RoI sizes S; a step
+   embeds ``batch x (proposals_per_sample + 1)`` RoIs, so its cost is that times the figure.
+4. Reports the recorded training times of the shipped detector and head.
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ from egoloc.data.synthetic.export import WorldSettings, generate_world
 from egoloc.data.vq2d import VQ2DDataModule
 from egoloc.models.detector import read_checkpoint, resolve_weights
 from egoloc.models.module import DEFAULT_CHECKPOINT, SiameseModule, module_from_checkpoint
+from egoloc.models.siamese import HeadConfig, SiameseHead
 from egoloc.utils.io import write_json
 
 TRAINING_SEED = 1000  # the seed of the shipped model's training world (egoloc/assets/README.md)
@@ -46,7 +50,7 @@ def throughput(module: SiameseModule, dm: VQ2DDataModule, steps: int) -> float:
         for batch in loader:
             if batch is None:
                 continue
-            loss, _ = module.compute_loss(batch, done)
+            loss, _ = module.compute_loss(batch)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -60,12 +64,27 @@ def throughput(module: SiameseModule, dm: VQ2DDataModule, steps: int) -> float:
     return seen / (time.perf_counter() - start)
 
 
+def head_costs(rois: int = 32, repeats: int = 2) -> dict[str, float]:
+    """Milliseconds per RoI of a head training step, for C in (256, 128, 64), S in (14, 7)."""
+    out = {}
+    for c in (256, 128, 64):
+        for size in (14, 7):
+            head = SiameseHead(HeadConfig(in_channels=c, channels=c, embed_dim=256, groups=16))
+            x = torch.randn(rois, c, size, size)
+            head.embed(x).sum().backward()  # warm-up
+            start = time.perf_counter()
+            for _ in range(repeats):
+                head.embed(x).sum().backward()
+            out[f"C{c}_S{size}"] = 1000 * (time.perf_counter() - start) / (repeats * rois)
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seed", type=int, required=True, help="seed of the validation scenes")
     parser.add_argument("--json", required=True, help="output JSON")
     parser.add_argument("--checkpoint", default=str(DEFAULT_CHECKPOINT))
-    parser.add_argument("--work", default="benchmarks/work/training", help="data folder")
+    parser.add_argument("--work", default="work/benchmarks/training", help="data folder")
     parser.add_argument("--scenes", type=int, default=3)
     parser.add_argument("--frames", type=int, default=150)
     parser.add_argument("--steps", type=int, default=20, help="timed steps per throughput run")
@@ -117,13 +136,17 @@ def main(argv: list[str] | None = None) -> int:
         key = "samples_per_s_cached" if cache == "memory" else "samples_per_s_uncached"
         timing[key] = throughput(module, dm, args.steps)
 
+    costs = head_costs()
+    cfg = module.head_config
+    per_step = batch * (module.loss_config.proposals_per_sample + 1)
+
     recorded: dict[str, float | None] = {}
     det_path = resolve_weights(module.detector_config.weights)
     if det_path is not None:
         det, _ = read_checkpoint(det_path)
         recorded["detector_train_seconds"] = det.get("figures", {}).get("train_seconds")
     ckpt, _ = read_checkpoint(Path(args.checkpoint))
-    recorded["head_train_seconds"] = ckpt.get("egoloc", {}).get("head_train_seconds")
+    recorded["head_train_seconds"] = ckpt.get("egoloc", {}).get("train_seconds")
 
     result = {
         "seed": args.seed,
@@ -135,6 +158,9 @@ def main(argv: list[str] | None = None) -> int:
         "ap": metrics["val/ap"],
         **timing,
         "batch_size": batch,
+        "head_cost_ms_per_roi": costs,
+        "rois_per_step": per_step,
+        "head": f"C={cfg.channels} S={module.detector_config.roi_size} D={cfg.embed_dim}",
         **recorded,
         "goals": GOALS,
         "goals_met": all(

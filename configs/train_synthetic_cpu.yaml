@@ -21,7 +21,6 @@ trainer:
         save_last: true
         filename: "step{step}-top1{val/top1_accuracy:.3f}"
         auto_insert_metric_name: false
-    - class_path: lightning.pytorch.callbacks.Timer  # its train time goes into the export
     - class_path: lightning.pytorch.callbacks.LearningRateMonitor
       init_args:
         logging_interval: step
@@ -30,7 +29,7 @@ model:
     backbone: timm:resnet10t
     weights: asset:detector_synthetic.pt
     num_proposals: 200
-    roi_size: 7
+    roi_size: 5
     min_size: 360
     max_size: 480
     fpn_channels: 64
@@ -41,17 +40,17 @@ model:
     nms_threshold: 0.7
   head:
     in_channels: 64
-    channels: 64
+    channels: 32
     num_blocks: 4
     hidden: 1024
     embed_dim: 256
-    groups: 16
+    groups: 8
   crop:
     context: 8
     size: 64
   loss:
     iou_threshold: 0.5
-    proposals_per_sample: 48
+    proposals_per_sample: 24
     num_negatives: 64
     positive_fraction: 0.25
     cross_batch_negatives: true
@@ -64,8 +63,8 @@ model:
     milestones: [1000]
     gamma: 0.1
 data:
-  train: [data/synthetic_train]
-  val: [data/synthetic_val]
+  train: [work/synthetic/train]
+  val: [work/synthetic/val]
   batch_size: 16
   num_workers: 0
   max_frames_per_track: 12

@@ -37,7 +37,13 @@ from tqdm import tqdm
 from egoloc.data.manifest import Manifest
 from egoloc.data.vq2d import image_to_tensor
 from egoloc.errors import InputError
-from egoloc.models.detector import DetectorConfig, ProposalNet, save_detector_checkpoint
+from egoloc.models.detector import (
+    DetectorConfig,
+    ProposalNet,
+    load_detector_weights,
+    read_checkpoint,
+    save_detector_checkpoint,
+)
 
 log = logging.getLogger("egoloc.models.detector_train")
 
@@ -156,11 +162,15 @@ def train_detector(
     train: list[FrameTargets],
     cfg: DetectorTraining,
     val: list[FrameTargets] | None = None,
+    init: str | Path | None = None,
 ) -> tuple[ProposalNet, dict[str, float]]:
-    """Train backbone + RPN from scratch; return the network and its figures."""
+    """Train backbone + RPN, from scratch or from the detector checkpoint ``init`` (a further
+    round of training with a fresh schedule); return the network and its figures."""
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     net = ProposalNet(config, norm_layer=nn.BatchNorm2d)
+    if init is not None:
+        load_detector_weights(net, str(init))
     net.train()
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
 
@@ -235,6 +245,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
             type=type(getattr(d, f.name)),
             default=getattr(d, f.name),
         )
+    parser.add_argument("--init", default=None, help="continue from this detector checkpoint")
     parser.add_argument("--threads", type=int, default=2, help="torch CPU threads")
 
 
@@ -247,7 +258,13 @@ def run(args: argparse.Namespace) -> int:
     train = load_frames(args.data, cfg.min_visible, cfg.min_side)
     val = load_frames(args.val, cfg.min_visible, cfg.min_side) if args.val else None
     log.info("training frames: %d (%d boxes)", len(train), sum(len(f.boxes) for f in train))
-    net, figures = train_detector(config, train, cfg, val)
-    out = save_detector_checkpoint(args.out, net, training=dataclasses.asdict(cfg), figures=figures)
+    net, figures = train_detector(config, train, cfg, val, args.init)
+    rounds = [dataclasses.asdict(cfg)]
+    if args.init is not None:  # keep the history: total steps and seconds over every round
+        before, _ = read_checkpoint(Path(args.init))
+        rounds = before.get("training_rounds", [before.get("training", {})]) + rounds
+        figures["train_seconds"] += before.get("figures", {}).get("train_seconds", 0.0)
+    figures["steps"] = sum(r.get("steps", 0) for r in rounds)
+    out = save_detector_checkpoint(args.out, net, training_rounds=rounds, figures=figures)
     print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB): {figures}")
     return 0

@@ -7,14 +7,16 @@ to different groups (videos): inside one video the other frame may show the quer
 such pairs are ignored. A label matrix holds ``1`` (positive), ``0`` (negative) and ``-1``
 (ignored).
 
-Mining: for each query keep the ``num_negatives`` negatives with the highest logits (the
-hardest) and at most ``positive_fraction / (1 - positive_fraction)`` times as many positives
-(drawn at random when there are more), so positives make at most that fraction of the terms.
+Mining and loss: for each query keep every positive and the ``num_negatives`` negatives with
+the highest logits (the hardest); the binary cross-entropy of the positives weighs
+``positive_fraction`` of the loss and that of the negatives the rest, however few positives a
+frame has.
 """
 
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 from torchvision.ops import box_iou
 
@@ -59,41 +61,56 @@ def label_matrix(
     return labels
 
 
-def select_terms(
-    logits: Tensor,
-    labels: Tensor,
-    num_negatives: int = 64,
-    positive_fraction: float = 0.25,
-    generator: torch.Generator | None = None,
-) -> Tensor:
-    """Which (query, proposal) pairs enter the loss: hard negatives and sampled positives.
+def select_terms(logits: Tensor, labels: Tensor, num_negatives: int = 64) -> Tensor:
+    """Which (query, proposal) pairs enter the loss: every positive and, per query, the
+    ``num_negatives`` negatives with the highest logits (the hardest).
 
     Args:
         logits: ``(B, N)`` scores (only their order among negatives matters).
         labels: ``(B, N)`` in ``{1, 0, -1}`` (:func:`label_matrix`).
         num_negatives: hardest negatives kept per query.
-        positive_fraction: upper bound of the positives' share of a query's terms, in (0, 1).
-        generator: random source of the positive sampling (CPU).
 
     Returns:
         ``(B, N)`` bool mask.
     """
-    if not 0.0 < positive_fraction < 1.0:
-        raise ValueError(f"positive_fraction must be in (0, 1), got {positive_fraction}")
-    mask = torch.zeros_like(labels, dtype=torch.bool)
-    ratio = positive_fraction / (1.0 - positive_fraction)
+    mask = labels == POSITIVE
     for q in range(labels.shape[0]):
         neg = torch.nonzero(labels[q] == NEGATIVE).flatten()
         if len(neg) > num_negatives:
             neg = neg[logits[q, neg].topk(num_negatives).indices]
         mask[q, neg] = True
-        pos = torch.nonzero(labels[q] == POSITIVE).flatten()
-        cap = max(1, int(ratio * len(neg)))
-        if len(pos) > cap:
-            pick = torch.randperm(len(pos), generator=generator)[:cap]
-            pos = pos[pick.to(pos.device)]
-        mask[q, pos] = True
     return mask
+
+
+def mined_bce(
+    logits: Tensor, labels: Tensor, num_negatives: int = 64, positive_fraction: float = 0.25
+) -> Tensor:
+    """Binary cross-entropy over all positives and the hardest negatives, positives weighing
+    ``positive_fraction`` of the loss: ``f * mean(BCE of positives) + (1 - f) * mean(BCE of
+    kept negatives)`` (a term without pairs counts 0).
+
+    Args:
+        logits: ``(B, N)``.
+        labels: ``(B, N)`` in ``{1, 0, -1}``.
+        num_negatives: hardest negatives kept per query.
+        positive_fraction: the positives' share of the loss, in (0, 1).
+
+    Returns:
+        A scalar.
+    """
+    if not 0.0 < positive_fraction < 1.0:
+        raise ValueError(f"positive_fraction must be in (0, 1), got {positive_fraction}")
+    mask = select_terms(logits.detach(), labels, num_negatives)
+    bce = F.binary_cross_entropy_with_logits(
+        logits, labels.clamp(min=0).to(logits), reduction="none"
+    )
+    pos, neg = mask & (labels == POSITIVE), mask & (labels == NEGATIVE)
+    loss = logits.new_zeros(())
+    if pos.any():
+        loss = loss + positive_fraction * bce[pos].mean()
+    if neg.any():
+        loss = loss + (1.0 - positive_fraction) * bce[neg].mean()
+    return loss
 
 
 def average_precision(scores: Tensor, labels: Tensor) -> float:

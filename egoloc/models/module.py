@@ -21,20 +21,20 @@ import argparse
 import dataclasses
 import logging
 import os
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from lightning import LightningModule
 from torch import Tensor, nn
 
 from egoloc.data.vq2d import prepare_crop
 from egoloc.errors import InputError
 from egoloc.models.detector import ASSETS_DIR, DetectorConfig, FrozenDetector, read_checkpoint
-from egoloc.models.labels import average_precision, label_matrix, retrieval_hits, select_terms
+from egoloc.models.labels import average_precision, label_matrix, mined_bce, retrieval_hits
 from egoloc.models.siamese import HeadConfig, SiameseHead
 from egoloc.utils.io import atomic_path
 
@@ -66,7 +66,7 @@ class LossConfig:
         proposals_per_sample: top proposals (by objectness) of each training frame used as
             candidates (and cached); the ground-truth box is added to them.
         num_negatives: hardest negatives kept per query.
-        positive_fraction: at most this share of a query's terms are positives.
+        positive_fraction: the positives' share of the loss (the rest is the negatives').
         cross_batch_negatives: other videos' proposals in the batch are negatives too.
     """
 
@@ -146,7 +146,6 @@ class SiameseModule(LightningModule):
         optim: optimiser and schedule.
         init_from: a checkpoint (Lightning or exported) whose head weights start the training:
             fine-tuning on new data, with a fresh optimiser.
-        seed: seed of the positive sampling (with the step number).
     """
 
     def __init__(
@@ -157,7 +156,6 @@ class SiameseModule(LightningModule):
         loss: LossConfig | None = None,
         optim: OptimConfig | None = None,
         init_from: str | None = None,
-        seed: int = 0,
     ) -> None:
         super().__init__()
         self.detector_config = _as(DetectorConfig, detector)
@@ -165,7 +163,6 @@ class SiameseModule(LightningModule):
         self.crop = _as(CropConfig, crop)
         self.loss_config = _as(LossConfig, loss)
         self.optim = _as(OptimConfig, optim)
-        self.seed = seed
         _check_head_matches(self.detector_config, self.head_config)
         # plain dicts, so a checkpoint loads with torch.load(weights_only=True)
         self.save_hyperparameters(
@@ -175,7 +172,6 @@ class SiameseModule(LightningModule):
                 "crop": dataclasses.asdict(self.crop),
                 "loss": dataclasses.asdict(self.loss_config),
                 "optim": dataclasses.asdict(self.optim),
-                "seed": seed,
             }
         )
         self.detector = FrozenDetector(self.detector_config)
@@ -187,6 +183,8 @@ class SiameseModule(LightningModule):
             log.info("head initialised from %s", init_from)
         self._eval_scores: list[Tensor] = []
         self._eval_labels: list[Tensor] = []
+        self._seconds_before = 0.0  # training time of earlier runs (resumed checkpoints)
+        self._train_start: float | None = None
 
     # ------------------------------------------------------------------ data hookup
     def _datamodule(self) -> Any:
@@ -202,6 +200,7 @@ class SiameseModule(LightningModule):
 
     def on_fit_start(self) -> None:
         """Fill the training feature cache, now that the detector is on its device."""
+        self._train_start = time.perf_counter()
         dm = self._datamodule()
         if dm is not None:
             dm.attach(
@@ -210,6 +209,11 @@ class SiameseModule(LightningModule):
                 self.detector,
                 self.loss_config.proposals_per_sample,
             )
+
+    def train_seconds(self) -> float:
+        """Wall time of training so far (cache filling included), over resumed runs too."""
+        running = 0.0 if self._train_start is None else time.perf_counter() - self._train_start
+        return self._seconds_before + running
 
     # ------------------------------------------------------------------ steps
     def _features(
@@ -229,9 +233,8 @@ class SiameseModule(LightningModule):
             self.detector.crop_features(batch["crop"]),
         )
 
-    def compute_loss(self, batch: dict[str, Any], step: int) -> tuple[Tensor, dict[str, float]]:
-        """The training loss of a batch and a few statistics (the positive sampling is seeded
-        by ``seed`` and ``step``)."""
+    def compute_loss(self, batch: dict[str, Any]) -> tuple[Tensor, dict[str, float]]:
+        """The training loss of a batch and a few statistics."""
         cfg = self.loss_config
         boxes, feats, gt_feats, crop_feats = self._features(batch, cfg.proposals_per_sample)
         cand_boxes = [torch.cat([b, g[None]]) for b, g in zip(boxes, batch["gt_box"], strict=True)]
@@ -246,21 +249,17 @@ class SiameseModule(LightningModule):
             cfg.iou_threshold,
             cfg.cross_batch_negatives,
         )
-        generator = torch.Generator().manual_seed(self.seed * 1_000_003 + step)
-        mask = select_terms(
-            logits.detach(), labels, cfg.num_negatives, cfg.positive_fraction, generator
-        )
-        target = labels[mask].float()
-        loss = F.binary_cross_entropy_with_logits(logits[mask], target)
-        return loss, {"positive_share": float(target.mean()), "terms": float(mask.sum())}
+        loss = mined_bce(logits, labels, cfg.num_negatives, cfg.positive_fraction)
+        positives = (labels == 1).sum(1).float().mean()
+        return loss, {"positives_per_query": float(positives)}
 
     def training_step(self, batch: dict[str, Any] | None, batch_idx: int) -> Tensor | None:
         if batch is None:  # every frame of the batch was unreadable (already warned)
             return None
-        loss, stats = self.compute_loss(batch, self.global_step)
+        loss, stats = self.compute_loss(batch)
         n = len(batch["gt_box"])
         self.log("train/loss", loss, prog_bar=True, batch_size=n)
-        self.log("train/positive_share", stats["positive_share"], batch_size=n)
+        self.log("train/positives_per_query", stats["positives_per_query"], batch_size=n)
         return loss
 
     def _evaluate(self, batch: dict[str, Any] | None, prefix: str) -> None:
@@ -332,11 +331,14 @@ class SiameseModule(LightningModule):
         checkpoint["egoloc"] = {
             "detector_fingerprint": self.detector.fingerprint,
             "init_from": self.init_from,
+            "train_seconds": self.train_seconds(),
         }
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         """Refuse a checkpoint trained on another detector; put the detector's weights back."""
-        saved = checkpoint.get("egoloc", {}).get("detector_fingerprint")
+        info = checkpoint.get("egoloc", {})
+        self._seconds_before = float(info.get("train_seconds", 0.0))
+        saved = info.get("detector_fingerprint")
         if saved is not None and saved != self.detector.fingerprint:
             raise InputError(
                 "checkpoint",
@@ -426,10 +428,7 @@ def module_from_checkpoint(checkpoint: str | os.PathLike[str]) -> SiameseModule:
     path = Path(checkpoint)
     data = _read_model_file(path)
     hp = data["hyper_parameters"]
-    module = SiameseModule(
-        **{k: hp.get(k) for k in ("detector", "head", "crop", "loss", "optim")},
-        seed=int(hp.get("seed", 0)),
-    )
+    module = SiameseModule(**{k: hp.get(k) for k in ("detector", "head", "crop", "loss", "optim")})
     saved = data.get("egoloc", {}).get("detector_fingerprint")
     if saved is not None and saved != module.detector.fingerprint:
         raise InputError(
@@ -468,7 +467,7 @@ def export_checkpoint(
     hp = {
         k: v
         for k, v in data["hyper_parameters"].items()
-        if k in ("detector", "head", "crop", "loss", "optim", "seed")
+        if k in ("detector", "head", "crop", "loss", "optim")
     }
     if detector_weights is not None:
         hp["detector"] = {**hp["detector"], "weights": detector_weights}
@@ -477,14 +476,15 @@ def export_checkpoint(
         for k, v in data["state_dict"].items()
         if k.startswith("head.")
     }
-    extra = dict(data.get("egoloc", {}))
-    for name, cb in (data.get("callbacks") or {}).items():
-        if name.startswith("Timer") and isinstance(cb, dict):  # Lightning's Timer callback
-            extra["head_train_seconds"] = cb.get("time_elapsed", {}).get("train")
     out = Path(dst)
     with atomic_path(out) as tmp:
         torch.save(
-            {"format": EXPORT_FORMAT, "hyper_parameters": hp, "state_dict": state, "egoloc": extra},
+            {
+                "format": EXPORT_FORMAT,
+                "hyper_parameters": hp,
+                "state_dict": state,
+                "egoloc": data.get("egoloc", {}),
+            },
             tmp,
         )
     load_retrieval_model(out)  # the export must load, with the detector it names

@@ -41,16 +41,16 @@ def test_cached_and_uncached_losses_match(tiny_world, tiny_configs):
     model, dm = make(tiny_world, tiny_configs, cache_dtype="float32")
     plain, cached = batches(model, dm)
     assert "image" in plain and "prop_feats" in cached
-    for step in (0, 7):
-        a, _ = model.compute_loss(plain, step)
-        b, _ = model.compute_loss(cached, step)
-        torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
+    a, stats = model.compute_loss(plain)
+    b, _ = model.compute_loss(cached)
+    torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
+    assert stats["positives_per_query"] >= 1  # the ground-truth box at least
     # the gradients agree too
     model.zero_grad()
-    model.compute_loss(plain, 1)[0].backward()
+    model.compute_loss(plain)[0].backward()
     g1 = [p.grad.clone() for p in model.head.parameters()]
     model.zero_grad()
-    model.compute_loss(cached, 1)[0].backward()
+    model.compute_loss(cached)[0].backward()
     for x, y in zip(g1, [p.grad for p in model.head.parameters()], strict=True):
         torch.testing.assert_close(x, y, atol=1e-4, rtol=1e-3)
 
@@ -58,8 +58,8 @@ def test_cached_and_uncached_losses_match(tiny_world, tiny_configs):
 def test_float16_cache_is_close_and_half_the_size(tiny_world, tiny_configs):
     model, dm = make(tiny_world, tiny_configs, cache_dtype="float16")
     plain, cached = batches(model, dm)
-    a, _ = model.compute_loss(plain, 0)
-    b, _ = model.compute_loss(cached, 0)
+    a, _ = model.compute_loss(plain)
+    b, _ = model.compute_loss(cached)
     a, b = float(a.detach()), float(b.detach())
     assert abs(a - b) < 2e-2 * max(1.0, abs(a))
     half = dm.datasets["train"].cache.nbytes()

@@ -7,7 +7,13 @@ import math
 import pytest
 import torch
 
-from egoloc.models.labels import average_precision, label_matrix, retrieval_hits, select_terms
+from egoloc.models.labels import (
+    average_precision,
+    label_matrix,
+    mined_bce,
+    retrieval_hits,
+    select_terms,
+)
 
 GT = torch.tensor([[0.0, 0.0, 10.0, 10.0], [100.0, 100.0, 120.0, 110.0], [0.0, 0.0, 4.0, 4.0]])
 
@@ -37,27 +43,32 @@ def test_labels_by_iou_and_group():
 
 
 def test_hardest_negatives_are_kept():
-    labels = torch.tensor([[1, 0, 0, 0, 0, 0, -1]])
-    logits = torch.tensor([[0.0, 5.0, -1.0, 3.0, 4.0, -2.0, 9.0]])
-    mask = select_terms(logits, labels, num_negatives=2, positive_fraction=1 / 3)
+    labels = torch.tensor([[1, 0, 0, 0, 0, 0, -1], [0, 1, 1, -1, 0, 0, 0]])
+    logits = torch.tensor([[0.0, 5.0, -1.0, 3.0, 4.0, -2.0, 9.0], [1.0, 0, 0, 9, 2, 3, -4]])
+    mask = select_terms(logits, labels, num_negatives=2)
     assert mask[0].tolist() == [True, True, False, False, True, False, False]
+    assert mask[1].tolist() == [False, True, True, False, True, True, False]
+    assert select_terms(logits, labels, num_negatives=64).tolist() == (labels >= 0).tolist()
 
 
-def test_positive_fraction_caps_positives():
-    labels = torch.tensor([[1] * 10 + [0] * 6])
-    logits = torch.zeros(1, 16)
-    g = torch.Generator().manual_seed(0)
-    mask = select_terms(logits, labels, num_negatives=4, positive_fraction=0.2, generator=g)
-    assert int(mask[0, 10:].sum()) == 4  # the negatives kept
-    assert int(mask[0, :10].sum()) == 1  # 0.2 / 0.8 * 4 = 1 positive
-    mask = select_terms(logits, labels, num_negatives=4, positive_fraction=0.5, generator=g)
-    assert int(mask[0, :10].sum()) == 4
-    # fewer positives than the cap: all of them; ignored pairs never enter
-    labels = torch.tensor([[1, -1, 0, 0, 0]])
-    mask = select_terms(torch.zeros(1, 5), labels, num_negatives=64, positive_fraction=0.25)
-    assert mask[0].tolist() == [True, False, True, True, True]
+def test_mined_bce_known_answer():
+    """Logits 0 give BCE log 2 for every pair: f log2 + (1 - f) log2 = log 2; with one
+    positive at logit +inf-ish the positive term vanishes."""
+    labels = torch.tensor([[1, 0, 0, -1]])
+    zeros = torch.zeros(1, 4)
+    assert float(mined_bce(zeros, labels, 64, 0.25)) == pytest.approx(math.log(2))
+    logits = torch.tensor([[30.0, 0.0, math.log(3), 50.0]])
+    # negatives: BCE(0) = log 2, BCE(log 3) = log 4; mean = 1.5 log 2; positive ~ 0
+    expected = 0.75 * 1.5 * math.log(2)
+    assert float(mined_bce(logits, labels, 64, 0.25)) == pytest.approx(expected, rel=1e-6)
+    # only the hardest negative (log 3): 0.75 * log 4
+    assert float(mined_bce(logits, labels, 1, 0.25)) == pytest.approx(0.75 * math.log(4), rel=1e-6)
+    # the positives' weight does not depend on how many negatives there are
+    few = mined_bce(torch.tensor([[-1.0, 0.0]]), torch.tensor([[1, 0]]), 64, 0.5)
+    many = mined_bce(torch.tensor([[-1.0] + [0.0] * 9]), torch.tensor([[1] + [0] * 9]), 64, 0.5)
+    torch.testing.assert_close(few, many)
     with pytest.raises(ValueError):
-        select_terms(logits, labels, positive_fraction=1.0)
+        mined_bce(zeros, labels, positive_fraction=1.0)
 
 
 def test_average_precision_known_answers():

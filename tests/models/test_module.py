@@ -111,6 +111,7 @@ def test_fit_resume_validate_export_load_finetune(tiny_world, tiny_configs, tmp_
     )
     resumed = torch.load(ckpts / "last.ckpt", weights_only=True)
     assert resumed["global_step"] == 3
+    assert resumed["egoloc"]["train_seconds"] > first["egoloc"]["train_seconds"] > 0
     main(["validate", "--config", str(cfg), "--ckpt_path", str(ckpts / "last.ckpt")])
     metrics = (tmp_path / "logs").rglob("metrics.csv")
     text = "".join(p.read_text() for p in metrics)
