@@ -26,7 +26,7 @@ from __future__ import annotations
 import hashlib
 import logging
 import os
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -36,7 +36,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 from tqdm.auto import tqdm
 
-from egoloc.data.ego4d import VQ2DQuery
+from egoloc.data.ego4d import QueryKey, VQ2DQuery
 from egoloc.data.frames import FrameSource
 from egoloc.data.vq2d import image_to_tensor, scaled_box
 from egoloc.errors import InputError
@@ -118,42 +118,68 @@ class _Query:
     scale: np.ndarray | None = None
 
 
-def _prepare_query(model: RetrievalModel, source: FrameSource, query: VQ2DQuery) -> _Query:
+def _prepare_query(
+    model: RetrievalModel, source: FrameSource, query: VQ2DQuery, photo: np.ndarray | None = None
+) -> _Query:
     """Read and check a query's visual crop; a query that cannot be searched gets a note.
 
     The crop box is in original pixels (``original_width x original_height``); the frame file
-    may be smaller or larger, and the box is scaled to the file's pixels."""
+    may be smaller or larger, and the box is scaled to the file's pixels. With ``photo`` (an
+    RGB ``(h, w, 3)`` uint8 image of the object, already cropped to it) the visual crop is that
+    whole image instead, and boxes stay in frame-file pixels."""
     if query.query_frame <= 0:
         return _Query(query, note="query frame 0: the search window [0, 0) is empty")
     vc = query.visual_crop
-    try:
-        image = source.read(query.key.clip_uid, vc.frame_number)
-    except InputError as e:
-        return _Query(query, note=f"visual crop frame unavailable: {e}")
-    h, w = image.shape[:2]
-    x1, y1, x2, y2 = box = scaled_box(vc, w, h)
+    if photo is not None:
+        image, where = photo, "the query photo"
+        h, w = image.shape[:2]
+        x1, y1, x2, y2 = box = np.array([0.0, 0.0, w, h])
+    else:
+        try:
+            image = source.read(query.key.clip_uid, vc.frame_number)
+        except InputError as e:
+            return _Query(query, note=f"visual crop frame unavailable: {e}")
+        where = f"frame {vc.frame_number}"
+        h, w = image.shape[:2]
+        x1, y1, x2, y2 = box = scaled_box(vc, w, h)
     if min(x2, w) - max(x1, 0) < 1 or min(y2, h) - max(y1, 0) < 1:
         return _Query(
             query,
-            note=f"blank visual crop: box {vc.xyxy.round(1).tolist()} has no area inside "
-            f"frame {vc.frame_number}",
+            note=f"blank visual crop: box {vc.xyxy.round(1).tolist()} has no area inside {where}",
         )
     inside = image[
         int(max(y1, 0)) : int(np.ceil(min(y2, h))), int(max(x1, 0)) : int(np.ceil(min(x2, w)))
     ]
     if int(inside.max()) == int(inside.min()):
-        return _Query(query, note=f"blank visual crop: uniform pixels in frame {vc.frame_number}")
+        return _Query(query, note=f"blank visual crop: uniform pixels in {where}")
     try:
         crop = model.prepare_crop(image, box)
     except InputError as e:
         return _Query(query, note=f"visual crop refused: {e}")
+    if photo is not None:
+        return _Query(query, crop=crop, scale=np.ones(4))
     scale = np.array([w / vc.original_width, h / vc.original_height] * 2)
     return _Query(query, crop=crop, scale=scale)
 
 
-def _cache_key(model_id: str, queries: Sequence[VQ2DQuery], frames: np.ndarray) -> str:
+def _cache_key(
+    model_id: str,
+    queries: Sequence[VQ2DQuery],
+    frames: np.ndarray,
+    crops: Mapping[QueryKey, np.ndarray],
+) -> str:
+    def photo_id(key: QueryKey) -> str | None:
+        photo = crops.get(key)
+        return None if photo is None else hashlib.sha256(np.ascontiguousarray(photo)).hexdigest()
+
     described = [
-        (tuple(q.key), q.query_frame, q.visual_crop.frame_number, q.visual_crop.xyxy.tolist())
+        (
+            tuple(q.key),
+            q.query_frame,
+            q.visual_crop.frame_number,
+            q.visual_crop.xyxy.tolist(),
+            photo_id(q.key),
+        )
         for q in queries
     ]
     return settings_hash(CACHE_VERSION, model_id, described, frames)
@@ -192,6 +218,7 @@ def score_clip(
     cache_dir: str | os.PathLike[str] | None = None,
     model_id: str | None = None,
     device: str | torch.device | None = None,
+    crops: Mapping[QueryKey, np.ndarray] | None = None,
 ) -> list[QueryResponse]:
     """Score every query of one clip in one pass over its frames.
 
@@ -205,6 +232,9 @@ def score_clip(
         model_id: the model's identity for the cache key (default: :func:`model_identity`;
             pass it when scoring many clips with the same model).
         device: where to run (default: where the model's weights are).
+        crops: per query key, a photo of the object (RGB ``(h, w, 3)`` uint8, cropped to it)
+            that replaces the query's visual crop (``egoloc locate``: the photo is not a clip
+            frame); those queries' boxes are in frame-file pixels.
 
     Returns:
         One unselected :class:`QueryResponse` per query, in the order given: ``frames (F,)``,
@@ -217,7 +247,8 @@ def score_clip(
     if device is not None:
         model.to(device)
     model.eval()
-    prepared = [_prepare_query(model, source, q) for q in queries]
+    crops = dict(crops or {})
+    prepared = [_prepare_query(model, source, q, crops.get(q.key)) for q in queries]
     for p in prepared:
         if p.note:
             log.warning("%s: %s", p.query.key, p.note)
@@ -233,7 +264,7 @@ def score_clip(
     cache = key = None
     if cache_dir is not None and frames.size:
         cache = Path(cache_dir) / clip_uid / CACHE_NAME
-        key = _cache_key(model_id or model_identity(model), queries, frames)
+        key = _cache_key(model_id or model_identity(model), queries, frames, crops)
         cached = _load_cache(cache, key, shape)
         if cached is not None:
             done = int(cached["done"])

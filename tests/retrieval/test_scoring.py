@@ -391,3 +391,26 @@ def test_retrieve_command(source: FrameSource, tmp_path: Path, capsys) -> None:
     argv[argv.index(str(ckpt))] = str(tmp_path / "missing.pt")
     assert cli_main(argv) == 2
     assert "missing.pt" in capsys.readouterr().err
+
+
+def test_a_photo_replaces_the_visual_crop(source: FrameSource, tmp_path: Path) -> None:
+    # the query's own crop box shows the red object; the photo shows the green one
+    photo = np.full((12, 12, 3), GREEN, dtype=np.uint8)
+    (by_photo,) = score_clip(
+        FakeModel(), source, "clip-1", [RED_Q], QUIET, crops={RED_Q.key: photo}
+    )
+    green = (by_photo.frames >= 20) & (by_photo.frames <= 27)
+    assert by_photo.scores[green].min() > 0.9 and by_photo.scores[~green].max() < 0.1
+    # boxes stay in frame-file pixels (no annotation scale for a photo)
+    np.testing.assert_allclose(by_photo.boxes[green], np.tile([0, 24, 32, 48], (8, 1)))
+    # the cache tells the photo from the crop it replaces
+    work = tmp_path / "work"
+    (red,) = score_clip(FakeModel(), source, "clip-1", [RED_Q], QUIET, cache_dir=work)
+    (again,) = score_clip(
+        FakeModel(), source, "clip-1", [RED_Q], QUIET, cache_dir=work, crops={RED_Q.key: photo}
+    )
+    np.testing.assert_allclose(again.scores, by_photo.scores, rtol=1e-6)
+    assert not np.allclose(again.scores, red.scores)
+    blank = np.full((12, 12, 3), 7, dtype=np.uint8)
+    (none,) = score_clip(FakeModel(), source, "clip-1", [RED_Q], QUIET, crops={RED_Q.key: blank})
+    assert none.frames.size == 0 and "query photo" in none.note
