@@ -1,0 +1,25 @@
+# VQ3D inference on a synthetic world with the shipped synthetic model (the defaults, spelled out).
+# python infer.py --config configs/infer_synthetic.yaml --data DIR --out OUT
+pipeline:
+  sfm:
+    camera_model: RADIAL_FISHEYE
+    overlap: 10
+    mapper: incremental
+    abs_pose_min_num_inliers: 15
+    init_min_tri_angle: 12.0
+    abs_pose_min_inlier_ratio: 0.2
+    ba_global_max_num_iterations: 30
+    localize: true
+  peaks:
+    median_kernel: 5
+    distance: 25
+    width: 3.0
+    prominence: 0.2
+    wlen: 50
+    rel_height: 0.5
+    strategy: last_peak
+  localization:
+    method: backproject
+    aggregation: weighted
+    depth: sfm          # median z-depth of the sparse SfM points inside the box: no weights needed
+device: cpu
