@@ -25,11 +25,11 @@ def parse_size(text: str) -> tuple[int, int]:
     return w, h
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Arguments of ``egoloc synth``."""
-    d = WorldSettings()
-    parser.add_argument("--out", required=True, help="dataset folder to create")
-    parser.add_argument("--seed", type=int, default=0, help="world seed (default 0)")
+def add_world_arguments(
+    parser: argparse.ArgumentParser, defaults: WorldSettings | None = None
+) -> None:
+    """The world's settings as options (``egoloc synth`` and the benchmarks share them)."""
+    d = defaults or WorldSettings()
     parser.add_argument("--scenes", type=int, default=d.scenes, help="rooms (one scan/video each)")
     parser.add_argument("--clips-per-scene", type=int, default=d.clips_per_scene)
     parser.add_argument("--frames", type=int, default=d.frames, help="frames per clip (5 fps)")
@@ -42,13 +42,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=d.renderings_per_scan,
         help="reference renderings per scan",
     )
-    parser.add_argument("--overwrite", action="store_true", help="replace an existing folder")
 
 
-def run(args: argparse.Namespace) -> int:
-    """Generate the world and print where it is."""
+def world_settings(args: argparse.Namespace) -> WorldSettings:
+    """The :class:`WorldSettings` of options added by :func:`add_world_arguments`."""
     width, height = parse_size(args.size)
-    settings = WorldSettings(
+    return WorldSettings(
         scenes=args.scenes,
         clips_per_scene=args.clips_per_scene,
         frames=args.frames,
@@ -58,6 +57,19 @@ def run(args: argparse.Namespace) -> int:
         height=height,
         renderings_per_scan=args.renderings,
     )
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``egoloc synth``."""
+    parser.add_argument("--out", required=True, help="dataset folder to create")
+    parser.add_argument("--seed", type=int, default=0, help="world seed (default 0)")
+    add_world_arguments(parser)
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing folder")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Generate the world and print where it is."""
+    settings = world_settings(args)
     manifest = generate_world(args.out, args.seed, settings, overwrite=args.overwrite)
     print(f"synthetic world: {manifest.root / 'manifest.json'}")
     return 0
