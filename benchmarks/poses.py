@@ -62,6 +62,7 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument("--self-calibrate", action="store_true", help="ignore the given intrinsics")
     p.add_argument("--mapper", default=c.mapper, choices=("incremental", "global"))
     p.add_argument("--max-features", type=int, default=4096, help="SIFT features per image")
+    p.add_argument("--peak-threshold", type=float, default=c.peak_threshold, help="SIFT contrast")
     p.add_argument("--guided", action="store_true", help="guided sequential matching")
     p.add_argument("--threads", type=int, default=2)
     return p.parse_args(argv)
@@ -122,6 +123,7 @@ def run(args: argparse.Namespace, work: Path) -> dict[str, Any]:
     conf = SfMConfig(
         mapper=args.mapper,
         max_num_features=args.max_features,
+        peak_threshold=args.peak_threshold,
         guided_matching=args.guided,
         num_threads=args.threads,
     )
@@ -169,6 +171,7 @@ def run(args: argparse.Namespace, work: Path) -> dict[str, Any]:
             "self_calibrate": args.self_calibrate,
             "mapper": args.mapper,
             "max_num_features": args.max_features,
+            "peak_threshold": args.peak_threshold,
             "guided_matching": args.guided,
             "threads": args.threads,
         },

@@ -127,7 +127,9 @@ def calibrate(
     work_dir = Path(work_dir)
     frames = sorted((int(fn), Path(p)) for fn, p in frames)
     calib_conf = dataclasses.replace(conf, localize=False)
-    key = settings_hash(calib_conf, [(fn, str(p)) for fn, p in frames])
+    key = settings_hash(
+        dataclasses.replace(calib_conf, num_threads=0), [(fn, str(p)) for fn, p in frames]
+    )
     cache = work_dir / CALIBRATION_JSON
     if cache.is_file():
         try:

@@ -1,9 +1,10 @@
 """Registration of a clip's reconstruction to the scan frame through reference renderings.
 
 A scan comes with renderings of known camera centres (``name X Y Z`` lines, scan frame,
-metres; :func:`egoloc.data.ego4d.load_renderings`). Each rendering is localised in the clip's
-reconstruction like an unregistered frame (:func:`egoloc.geometry.sfm.localize_images`: its
-matches to posed frames give 2D-3D correspondences; the focal length is estimated when the
+metres; :func:`egoloc.data.ego4d.load_renderings`). Each rendering is matched to the clip's
+posed frames (:func:`egoloc.geometry.sfm.match_to_keyframes`) and localised in each model of
+the reconstruction like an unregistered frame (:func:`egoloc.geometry.sfm.localize_images`:
+its matches to posed frames give 2D-3D correspondences; the focal length is estimated when the
 renderings' intrinsics are unknown). A robust Sim3 from the localised centres to the given
 ones (RANSAC, ``SfMConfig.reg_max_error`` metres) then maps poses and points to the scan
 frame; the residual is the RMS distance over its inliers. A model of the clip registered by
@@ -26,7 +27,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from pycolmap import image_pair_to_pair_id
 
 from egoloc.data.ego4d import load_renderings
 from egoloc.geometry.camera import Camera
@@ -41,7 +41,7 @@ from egoloc.geometry.sfm import (
     image_size,
     link_images,
     localize_images,
-    match_pairs,
+    match_to_keyframes,
     open_database,
 )
 
@@ -126,7 +126,7 @@ def _rendering_items(renderings: ReferenceRenderings) -> tuple[list[tuple[str, P
 
 
 def _rendering_camera(renderings: ReferenceRenderings, first: Path) -> Camera:
-    """The renderings' intrinsics, or a pinhole guess (focal length = image width) that the
+    """The renderings' intrinsics, or a pinhole guess (focal length = the longer side) that the
     localisation replaces by an estimate."""
     if renderings.camera is not None:
         return renderings.camera
@@ -137,44 +137,6 @@ def _rendering_camera(renderings: ReferenceRenderings, first: Path) -> Camera:
         height,
         np.array([float(max(width, height)), width / 2.0, height / 2.0]),
     )
-
-
-def _keyframes(poses: ClipPoses, count: int) -> list[int]:
-    """Up to ``count`` posed frames spread evenly over the clip, per model."""
-    chosen: list[int] = []
-    for model in np.unique(poses.model_id[poses.model_id >= 0]):
-        fns = poses.frame_numbers[poses.model_id == model]
-        take = np.unique(np.linspace(0, len(fns) - 1, min(count, len(fns))).round().astype(int))
-        chosen.extend(int(f) for f in fns[take])
-    return chosen
-
-
-def match_renderings(
-    db_path: Path, names: Sequence[str], poses: ClipPoses, conf: SfMConfig
-) -> None:
-    """Match renderings to the clip's posed frames: first to evenly spread keyframes, then to
-    the posed frames around the ``conf.reg_top_refs`` keyframes each matched best."""
-    frames = frame_images(db_path)
-    keyframes = [fn for fn in _keyframes(poses, conf.reg_keyframes) if fn in frames]
-    match_pairs(db_path, [(r, frames[k][1]) for r in names for k in keyframes], conf)
-    posed = np.array([int(f) for f in poses.frame_numbers[poses.posed] if int(f) in frames])
-    if len(keyframes) < 2 or not len(posed):
-        return
-    radius = max(1, int(np.ceil(np.median(np.diff(sorted(keyframes))))))
-    ids = image_ids_by_name(db_path)
-    with open_database(db_path) as db:
-        pair_ids, counts = db.read_two_view_geometry_num_inliers()
-    inliers = dict(zip(pair_ids, counts, strict=True))
-    pairs = []
-    for r in names:
-        scores = np.array(
-            [inliers.get(image_pair_to_pair_id(ids[r], frames[k][0]), 0) for k in keyframes]
-        )
-        for j in np.argsort(-scores, kind="stable")[: conf.reg_top_refs]:
-            if scores[j] > 0:
-                near = posed[np.abs(posed - keyframes[j]) <= radius]
-                pairs.extend((r, frames[int(f)][1]) for f in near)
-    match_pairs(db_path, sorted(set(pairs)), conf)
 
 
 def estimate_registration(
@@ -316,7 +278,7 @@ def register(
             conf,
             prior_focal=renderings.camera is not None,
         )
-    match_renderings(db_path, names, poses, conf)
+    match_to_keyframes(db_path, names, poses, conf)
     ids = image_ids_by_name(db_path)
     frames = {fn: image_id for fn, (image_id, _) in frame_images(db_path).items()}
     by_id = {ids[n]: n for n in names}

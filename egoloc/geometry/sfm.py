@@ -15,10 +15,11 @@ explicitly marked unposed.
 5. :func:`merge_models`: models that share registered frames are aligned into the largest
    one; the others stay separate, told apart by ``model_id``;
 6. :func:`localize_unregistered`: frames the mapper left out are matched to their nearest
-   posed frames; their 2D-3D correspondences come through those
-   matches (keypoints of posed frames that see map points, plus keypoints seen by two or
-   more posed frames, triangulated from their poses) and their poses are estimated and
-   refined by pycolmap (LO-RANSAC, then non-linear refinement).
+   posed frames and, wherever they may be looking, to keyframes of the whole clip
+   (:func:`match_to_keyframes`); their 2D-3D correspondences come through those matches
+   (keypoints of posed frames that see map points, plus keypoints seen by two or more posed
+   frames, triangulated from their poses) and their poses are estimated and refined by
+   pycolmap (LO-RANSAC, then non-linear refinement).
 
 Conventions: poses follow :mod:`egoloc.geometry.pose` (``T_world_cam``; COLMAP's
 ``cam_from_world`` is converted only there); pixel coordinates follow
@@ -93,6 +94,7 @@ class SfMConfig:
     # features
     max_image_size: int = -1  # longest side SIFT sees (-1: full resolution)
     max_num_features: int = 8192
+    peak_threshold: float = 0.003  # SIFT contrast threshold (COLMAP: 0.0067); more in blur
     # matching
     overlap: int = 10
     quadratic_overlap: bool = True
@@ -114,6 +116,9 @@ class SfMConfig:
     localize: bool = True
     loc_neighbors: int = 10  # nearest posed frames each unposed frame is matched against
     loc_guided_matching: bool = False  # match those pairs again, with guided matching
+    loc_keyframes: bool = True  # also match unposed frames to keyframes of the whole clip
+    keyframes: int = 30  # posed frames an image of unknown place is first matched against
+    keyframe_refs: int = 3  # best of those whose neighbourhoods are matched next
     loc_rounds: int = 2  # localised frames serve as references in the next round
     loc_min_inliers: int = 15
     loc_min_inlier_ratio: float = 0.1
@@ -128,8 +133,6 @@ class SfMConfig:
     # registration to the scan frame (egoloc.geometry.registration)
     reg_min_renderings: int = 3
     reg_max_error: float = 0.3  # metres: Sim3 inlier distance of a rendering's centre
-    reg_keyframes: int = 30  # posed frames each rendering is first matched against
-    reg_top_refs: int = 3  # best of those whose neighbourhoods are matched next
     # run
     num_threads: int = 2
     seed: int = 0
@@ -680,6 +683,7 @@ def extract_features(
     options.num_threads = _num_threads(conf)
     options.max_image_size = conf.max_image_size
     options.sift.max_num_features = conf.max_num_features
+    options.sift.peak_threshold = conf.peak_threshold
     with colmap_quiet():
         pycolmap.extract_features(
             db_path,
@@ -1230,6 +1234,48 @@ def localize_images(
     return found
 
 
+def _keyframes(poses: ClipPoses, count: int) -> list[int]:
+    """Up to ``count`` posed frames spread evenly over the clip, per model."""
+    chosen: list[int] = []
+    for model in np.unique(poses.model_id[poses.model_id >= 0]):
+        fns = poses.frame_numbers[poses.model_id == model]
+        take = np.unique(np.linspace(0, len(fns) - 1, min(count, len(fns))).round().astype(int))
+        chosen.extend(int(f) for f in fns[take])
+    return chosen
+
+
+def match_to_keyframes(
+    db_path: Path, names: Sequence[str], poses: ClipPoses, conf: SfMConfig
+) -> None:
+    """Match images (by name) to the clip's posed frames without knowing where they are:
+    first to ``conf.keyframes`` posed frames spread evenly over each model, then to the posed
+    frames around the ``conf.keyframe_refs`` keyframes each image matched best."""
+    frames = frame_images(db_path)
+    keyframes = [fn for fn in _keyframes(poses, conf.keyframes) if fn in frames]
+    match_pairs(db_path, [(r, frames[k][1]) for r in names for k in keyframes], conf)
+    posed = np.array([int(f) for f in poses.frame_numbers[poses.posed] if int(f) in frames])
+    if len(keyframes) < 2 or not len(posed):
+        return
+    radius = max(1, int(np.ceil(np.median(np.diff(sorted(keyframes))))))
+    ids = image_ids_by_name(db_path)
+    with open_database(db_path) as db:
+        pair_ids, counts = db.read_two_view_geometry_num_inliers()
+    inliers = dict(zip(pair_ids, counts, strict=True))
+    pairs = []
+    for r in names:
+        scores = np.array(
+            [
+                inliers.get(pycolmap.image_pair_to_pair_id(ids[r], frames[k][0]), 0)
+                for k in keyframes
+            ]
+        )
+        for j in np.argsort(-scores, kind="stable")[: conf.keyframe_refs]:
+            if scores[j] > 0:
+                near = posed[np.abs(posed - keyframes[j]) <= radius]
+                pairs.extend((r, frames[int(f)][1]) for f in near)
+    match_pairs(db_path, sorted(set(pairs)), conf)
+
+
 def _neighbour_pairs(
     targets: Sequence[int], posed: Sequence[int], names: dict[int, str], k: int
 ) -> list[tuple[str, str]]:
@@ -1277,6 +1323,8 @@ def localize_unregistered(
         ]
         match_pairs(db_path, pairs, conf, guided=conf.loc_guided_matching)
         matched.update(pairs)
+        if conf.loc_keyframes and r == 0:
+            match_to_keyframes(db_path, [names[t] for t in targets], current, conf)
         found = localize_images(
             db_path,
             [ids[t] for t in targets],
@@ -1388,7 +1436,13 @@ class StepLog:
         write_json(self.path, self.state)
 
 
-_FEATURE_SETTINGS = ("camera_model", "initial_focal_factor", "max_image_size", "max_num_features")
+_FEATURE_SETTINGS = (
+    "camera_model",
+    "initial_focal_factor",
+    "max_image_size",
+    "max_num_features",
+    "peak_threshold",
+)
 _MAPPING_SETTINGS = (
     "overlap",
     "quadratic_overlap",
