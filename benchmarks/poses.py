@@ -23,6 +23,7 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import platform
 import sys
@@ -36,7 +37,7 @@ import numpy as np
 from egoloc.cli import setup_logging
 from egoloc.data.ego4d import load_intrinsics
 from egoloc.data.manifest import Manifest
-from egoloc.data.synthetic.cli import parse_size
+from egoloc.data.synthetic.cli import add_world_arguments, world_settings
 from egoloc.data.synthetic.export import WorldSettings, generate_world
 from egoloc.data.synthetic.truth import ClipTruth, load_clip_truth, load_world
 from egoloc.geometry.camera import Camera
@@ -46,6 +47,18 @@ from egoloc.utils.io import write_json
 
 log = logging.getLogger("egoloc.benchmarks.poses")
 
+WORLD = WorldSettings(
+    scenes=1,
+    clips_per_scene=1,
+    frames=300,
+    queries_per_clip=0,
+    difficulty="hard",
+    width=480,
+    height=360,
+    renderings_per_scan=36,
+)
+"""The default world: one hard clip of 300 frames, no queries (they play no part here)."""
+
 
 def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     c = SfMConfig()
@@ -53,12 +66,7 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument("--seed", type=int, required=True, help="seed of the synthetic world")
     p.add_argument("--json", type=Path, required=True, help="where to write the figures")
     p.add_argument("--work", type=Path, help="folder for the world and poses (default: temporary)")
-    p.add_argument("--scenes", type=int, default=1)
-    p.add_argument("--clips-per-scene", type=int, default=1)
-    p.add_argument("--frames", type=int, default=300, help="frames per clip")
-    p.add_argument("--difficulty", default="hard")
-    p.add_argument("--size", default="480x360", help="frame size WxH")
-    p.add_argument("--renderings", type=int, default=36, help="reference renderings per scan")
+    add_world_arguments(p, WORLD)
     p.add_argument("--self-calibrate", action="store_true", help="ignore the given intrinsics")
     p.add_argument("--mapper", default=c.mapper, choices=("incremental", "global"))
     p.add_argument("--max-features", type=int, default=4096, help="SIFT features per image")
@@ -108,17 +116,8 @@ def clip_camera(manifest: Manifest, scan_uid: str, width: int, height: int) -> C
 
 
 def run(args: argparse.Namespace, work: Path) -> dict[str, Any]:
-    width, height = parse_size(args.size)
-    settings = WorldSettings(
-        scenes=args.scenes,
-        clips_per_scene=args.clips_per_scene,
-        frames=args.frames,
-        queries_per_clip=0,
-        difficulty=args.difficulty,
-        width=width,
-        height=height,
-        renderings_per_scan=args.renderings,
-    )
+    settings = world_settings(args)
+    width, height = settings.width, settings.height
     manifest = generate_world(work / f"world-seed{args.seed}", args.seed, settings)
     conf = SfMConfig(
         mapper=args.mapper,
@@ -163,11 +162,8 @@ def run(args: argparse.Namespace, work: Path) -> dict[str, Any]:
     return {
         "seed": args.seed,
         "settings": {
-            "difficulty": args.difficulty,
-            "frames_per_clip": args.frames,
+            "world": dataclasses.asdict(settings),
             "clips": len(clips),
-            "size": [width, height],
-            "renderings_per_scan": args.renderings,
             "self_calibrate": args.self_calibrate,
             "mapper": args.mapper,
             "max_num_features": args.max_features,
