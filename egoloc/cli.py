@@ -32,11 +32,20 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
+class _StderrHandler(logging.StreamHandler):
+    """Writes to whatever ``sys.stderr`` is when a record is emitted (tests and notebooks swap
+    it; a handler holding the stream it was made with would write to a closed file)."""
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.stream = sys.stderr
+        super().emit(record)
+
+
 def setup_logging(verbose: bool = False) -> None:
     """Send the ``egoloc`` logger to stderr (INFO, or DEBUG when verbose)."""
     logger = logging.getLogger("egoloc")
     if not logger.handlers:
-        handler = logging.StreamHandler()
+        handler = _StderrHandler()
         handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
         logger.addHandler(handler)
     logger.setLevel(logging.DEBUG if verbose else logging.INFO)
