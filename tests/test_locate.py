@@ -3,7 +3,6 @@ end (slow)."""
 
 from __future__ import annotations
 
-import logging
 import math
 
 import cv2
@@ -182,17 +181,6 @@ def test_model_info_tells_a_synthetic_model_from_others(tmp_path):
 @pytest.fixture
 def photo(tmp_path):
     return _write(tmp_path / "keys.png", _textured(64, 64))
-
-
-@pytest.fixture(autouse=True)
-def _drop_cli_log_handlers():
-    """The CLI adds a stderr handler to the "egoloc" logger; captured stderr is closed after
-    each test, so the handler goes with it."""
-    logger = logging.getLogger("egoloc")
-    before = list(logger.handlers)
-    yield
-    for handler in [h for h in logger.handlers if h not in before]:
-        logger.removeHandler(handler)
 
 
 def _run(capsys, *args):
