@@ -87,7 +87,7 @@ class Dataset:
         frames: where the clip frames are.
         intrinsics: per scan, per ``(width, height)``: the known camera (empty: self-calibrate).
         renderings: per scan: its reference renderings (missing: no registration).
-        ground_truth: the synthetic world's ground-truth folder (oracles only), or ``None``.
+        manifest: the dataset's manifest (its ``ground_truth`` serves the synthetic oracles only).
     """
 
     vq2d: VQ2DFile
@@ -96,7 +96,7 @@ class Dataset:
     frames: FrameSource
     intrinsics: dict[str, dict[tuple[int, int], Camera]]
     renderings: dict[str, ReferenceRenderings]
-    ground_truth: Path | None = None
+    manifest: Manifest | None = None
 
     @classmethod
     def from_manifest(cls, manifest: Manifest, vq3d: str | Path | None = None) -> Dataset:
@@ -132,9 +132,7 @@ class Dataset:
             )
             for scan, r in manifest.renderings.items()
         }
-        return cls(
-            vq2d, vq3d_file, links, manifest.frames, intrinsics, renderings, manifest.ground_truth
-        )
+        return cls(vq2d, vq3d_file, links, manifest.frames, intrinsics, renderings, manifest)
 
     def clips(self) -> list[str]:
         """The clips with at least one VQ3D query to answer, sorted."""
@@ -190,18 +188,18 @@ def clip_frames(frames: FrameSource, clip_uid: str) -> list[tuple[int, Path]]:
 
 
 def true_depth_context(
-    ground_truth: Path | None, clip_uid: str, query: VQ2DQuery
+    manifest: Manifest | None, clip_uid: str, query: VQ2DQuery
 ) -> dict[str, Any]:
     """Depth-source settings that only the synthetic world can give (the ``true`` oracle)."""
-    if ground_truth is None:
+    if manifest is None or manifest.ground_truth is None:
         return {}
     from egoloc.data.synthetic.truth import load_clip_truth, query_object
 
-    truth = load_clip_truth(ground_truth.parent, clip_uid)
+    truth = load_clip_truth(manifest, clip_uid)
     return {
         "depth_fn": truth.depth,
         "ids_fn": truth.ids,
-        "object_id": query_object(ground_truth.parent, query.key),
+        "object_id": query_object(manifest, query.key),
     }
 
 
@@ -311,7 +309,7 @@ def _localize(
     if loc_conf.method == "backproject":
         ctx: dict[str, Any] = {"clip_poses": poses, "model": depth_model, **loc_conf.depth_settings}
         if "true" in loc_conf.depth:
-            ctx.update(true_depth_context(dataset.ground_truth, clip_uid, query))
+            ctx.update(true_depth_context(dataset.manifest, clip_uid, query))
         depth = make_depth_source(loc_conf.depth, **ctx)
         if "network" in loc_conf.depth:
             read_image = lambda frame: dataset.frames.read(clip_uid, frame)  # noqa: E731

@@ -132,11 +132,18 @@ def shrink_box(box_xyxy: ArrayLike, shrink: float) -> np.ndarray:
     Returns:
         (4,) the shrunk box (same centre).
     """
-    box = _check_box(box_xyxy)
     if not 0.0 < shrink <= 1.0:
         raise ValueError(f"shrink must be in (0, 1], got {shrink}")
+    return scale_box(box_xyxy, shrink)
+
+
+def scale_box(box_xyxy: ArrayLike, factor: float) -> np.ndarray:
+    """A box scaled about its centre: ``(4,)`` -> ``(4,)``, width and height times ``factor``."""
+    box = _check_box(box_xyxy)
+    if not factor > 0.0:
+        raise ValueError(f"a box scale factor must be > 0, got {factor}")
     centre = (box[:2] + box[2:]) / 2.0
-    half = np.abs(box[2:] - box[:2]) * shrink / 2.0
+    half = np.abs(box[2:] - box[:2]) * factor / 2.0
     return np.concatenate([centre - half, centre + half])
 
 
@@ -220,36 +227,54 @@ class SfMPointsDepth:
 
     Needs no weights and no image; its units are those of the SfM world.
 
+    A small or textureless object may hold fewer than ``min_points`` points: the box is then
+    enlarged about its centre by each factor of ``grow`` in turn (the surface the object rests
+    on is at nearly its depth) until enough points fall inside; ``support`` says how many.
+
     Args:
         clip_poses: the clip's SfM result.
         min_points: fewer points inside the box than this gives ``None``.
         shrink: part of the box the points must fall in (see :func:`shrink_box`).
+        grow: enlargement factors tried in order when the box holds too few points (``()``:
+            none).
     """
 
     name = "sfm"
 
-    def __init__(self, clip_poses: ClipPosesLike, min_points: int = 3, shrink: float = 1.0):
+    def __init__(
+        self,
+        clip_poses: ClipPosesLike,
+        min_points: int = 3,
+        shrink: float = 1.0,
+        grow: tuple[float, ...] = (2.0, 3.0),
+    ):
         self.clip_poses = clip_poses
         self.min_points = int(min_points)
         self.shrink = float(shrink)
+        self.grow = tuple(float(g) for g in grow)
 
     def object_depth(
         self, frame_number: int, box_xyxy: ArrayLike, image: np.ndarray | None = None
     ) -> DepthEstimate | None:
         """See :class:`DepthSource`; ``image`` only gives the frame's size, if given."""
-        x1, y1, x2, y2 = shrink_box(box_xyxy, self.shrink)
+        box = shrink_box(box_xyxy, self.shrink)
         pixels, z = _point_depths(self.clip_poses, frame_number)
         if len(z) == 0:
             return None
         if image is not None:
             pixels = _scale_pixels(pixels, self.clip_poses.camera, image.shape[:2])
-        inside = (
-            (pixels[:, 0] >= x1)
-            & (pixels[:, 0] <= x2)
-            & (pixels[:, 1] >= y1)
-            & (pixels[:, 1] <= y2)
-        )
-        return _median_depth(z[inside], self.min_points, self.name)
+        for factor in (1.0, *self.grow):
+            x1, y1, x2, y2 = scale_box(box, factor)
+            inside = (
+                (pixels[:, 0] >= x1)
+                & (pixels[:, 0] <= x2)
+                & (pixels[:, 1] >= y1)
+                & (pixels[:, 1] <= y2)
+            )
+            estimate = _median_depth(z[inside], self.min_points, self.name)
+            if estimate is not None:
+                return estimate
+        return None
 
 
 class NetworkDepth:
@@ -415,7 +440,8 @@ def make_depth_source(name: str, **ctx: Any) -> DepthSource:
 
     Names and their settings (others in ``ctx`` are ignored, so one context serves all):
 
-    * ``"sfm"``: ``clip_poses`` (required), ``min_points`` (3), ``shrink`` (1.0).
+    * ``"sfm"``: ``clip_poses`` (required), ``min_points`` (3), ``shrink`` (1.0), ``grow``
+      (``(2.0, 3.0)``).
     * ``"network"``: ``model`` (a loaded network) or ``weights`` (a checkpoint path; default
       :func:`egoloc.models.depth_net.default_weights_path` of ``arch``) with ``arch``
       (``"dpt_small"``), ``device`` (``"cpu"``) and ``max_depth``; ``shrink`` (0.5),
@@ -441,6 +467,7 @@ def make_depth_source(name: str, **ctx: Any) -> DepthSource:
             _required(ctx, "clip_poses", name),
             min_points=int(ctx.get("min_points", 3)),
             shrink=float(ctx.get("shrink", 1.0)),
+            grow=tuple(ctx.get("grow", (2.0, 3.0))),
         )
     if name == "network":
         model = ctx.get("model")

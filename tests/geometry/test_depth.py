@@ -100,6 +100,20 @@ def test_sfm_depth_too_few_points_or_no_pose_gives_none():
     assert SfMPointsDepth(failed).object_depth(0, [30, 20, 70, 60], image) is None
 
 
+def test_sfm_depth_grows_a_box_that_holds_too_few_points():
+    # pixels (50, 40) z=2, (60, 40) z=3 and (80, 40) z=10; the box (45, 35, 55, 45) holds one
+    points_cam = np.array([[0.0, 0.0, 2.0], [0.3, 0.0, 3.0], [3.0, 0.0, 10.0]])
+    clip = clip_with_points(points_cam, POSE)
+    box = [45.0, 35.0, 55.0, 45.0]
+    assert SfMPointsDepth(clip, min_points=2, grow=()).object_depth(3, box) is None
+    # x2 -> (40, 30, 60, 50): (50, 40) and (60, 40) on its border -> median(2, 3)
+    est = SfMPointsDepth(clip, min_points=2, grow=(2.0, 8.0)).object_depth(3, box)
+    assert est.depth == pytest.approx(2.5) and est.support == 2
+    # three points needed: x2 is not enough, x8 -> (10, 0, 90, 80) holds all three
+    est = SfMPointsDepth(clip, min_points=3, grow=(2.0, 8.0)).object_depth(3, box)
+    assert est.depth == pytest.approx(3.0) and est.support == 3
+
+
 def test_sfm_depth_rescales_observations_to_the_image_size():
     # The SfM camera is 100x80; the frame is 200x160 and the box is in its pixels.
     points_cam = np.array([[0.0, 0.0, 2.0], [0.3, 0.0, 3.0], [3.0, 0.0, 10.0]])
