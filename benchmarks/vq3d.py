@@ -1,0 +1,123 @@
+"""VQ3D end to end on a synthetic world made from a seed: the official metrics of the default
+configuration and of one faithful to the paper, and the time per clip of each stage.
+
+    python benchmarks/vq3d.py --seed 0 --json vq3d.json [--depth-weights FILE]
+
+The paper's configuration (``configs/infer_paper.yaml``) uses a monocular depth network; no
+weights can be downloaded here, so without ``--depth-weights`` its depth falls back to the SfM
+points and the JSON says so (``paper_depth``). Both configurations share the work folder: poses
+and retrieval scores are computed once, and the stage timings are those of the first run.
+A benchmark, not a test: it makes its own data and runs for minutes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import yaml
+
+from egoloc.cli import setup_logging
+from egoloc.data.manifest import Manifest
+from egoloc.data.synthetic.cli import add_world_arguments, world_settings
+from egoloc.data.synthetic.export import WorldSettings, generate_world
+from egoloc.evaluation import evaluate
+from egoloc.geometry.sfm import SfMConfig
+from egoloc.models.module import DEFAULT_CHECKPOINT, load_retrieval_model
+from egoloc.pipeline import Dataset, PipelineConfig, predictions_for, run_dataset
+from egoloc.retrieval.peaks import PeakConfig
+from egoloc.vq3d import LocalizationConfig
+
+REPO = Path(__file__).resolve().parents[1]
+log = logging.getLogger("egoloc.bench")
+
+
+def paper_config(depth_available: bool) -> PipelineConfig:
+    """``configs/infer_paper.yaml`` as a PipelineConfig (its depth replaced when unavailable)."""
+    conf = yaml.safe_load((REPO / "configs" / "infer_paper.yaml").read_text())["pipeline"]
+    loc = conf["localization"]
+    if not depth_available:
+        loc = {**loc, "depth": "sfm"}
+    return PipelineConfig(
+        sfm=SfMConfig(**conf["sfm"]),
+        peaks=PeakConfig(**conf["peaks"]),
+        localization=LocalizationConfig(**loc),
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description="VQ3D metrics on a synthetic world, default vs paper")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", type=Path, required=True)
+    p.add_argument("--work", type=Path, default=None, help="folder for the world and caches")
+    add_world_arguments(
+        p, WorldSettings(scenes=3, clips_per_scene=1, frames=200, queries_per_clip=4)
+    )
+    p.add_argument("--model", type=Path, default=DEFAULT_CHECKPOINT)
+    p.add_argument("--depth-weights", type=Path, default=None)
+    args = p.parse_args(argv)
+    setup_logging()
+    work = args.work or Path("work") / f"bench_vq3d_{args.seed}"
+    settings = world_settings(args)
+    t = time.perf_counter()
+    manifest = generate_world(work / "world", args.seed, settings)
+    make_world_s = time.perf_counter() - t
+    dataset = Dataset.from_manifest(Manifest.load(manifest.root))
+    model = load_retrieval_model(args.model)
+    depth_model = None
+    if args.depth_weights is not None:
+        from egoloc.models.depth_net import load_depth_model
+
+        depth_model = load_depth_model(args.depth_weights)
+    configs = {"default": PipelineConfig(), "paper": paper_config(depth_model is not None)}
+    out: dict[str, object] = {
+        "seed": args.seed,
+        "world": dataclasses.asdict(settings),
+        "make_world_s": make_world_s,
+        "paper_depth": configs["paper"].localization.depth
+        + (
+            ""
+            if depth_model is not None
+            else " (no depth weights: SfM points instead of the network)"
+        ),
+    }
+    rows = []
+    for name, config in configs.items():
+        t = time.perf_counter()
+        results = run_dataset(dataset, model, work / "work", config, depth_model=depth_model)
+        metrics = evaluate(dataset.vq3d, predictions_for(dataset, results)).metrics
+        out[name] = metrics
+        out[f"{name}_wall_s"] = time.perf_counter() - t
+        if name == "default":
+            stages = sorted({k for r in results for k in r.timings})
+            out["s_per_clip"] = {
+                s: statistics.mean(r.timings.get(s, 0.0) for r in results) for s in stages
+            }
+            out["clips"] = len(results)
+            out["clip_failures"] = {r.clip_uid: r.failure for r in results if r.failure}
+        rows.append((name, metrics))
+    print(f"VQ3D on a synthetic world (seed {args.seed}, {len(dataset.vq3d.queries)} queries)")
+    print(f"{'config':<10}{'Succ %':>9}{'Succ* %':>9}{'L2 m':>8}{'Angle':>8}{'QwP %':>8}")
+    for name, m in rows:
+
+        def f(v, d=2):
+            return "-" if v is None else f"{v:.{d}f}"
+
+        print(
+            f"{name:<10}{f(m['succ']):>9}{f(m['succ_star']):>9}{f(m['l2'], 3):>8}"
+            f"{f(m['angle'], 3):>8}{f(m['qwp']):>8}"
+        )
+    print("seconds per clip: " + ", ".join(f"{k} {v:.1f}" for k, v in out["s_per_clip"].items()))
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    args.json.write_text(json.dumps(out, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
