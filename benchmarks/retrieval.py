@@ -1,7 +1,7 @@
 """Benchmark of VQ2D retrieval on the synthetic world (a benchmark, not a test).
 
-On a synthetic world made from ``--seed``, with the shipped retrieval model (or
-``--checkpoint``), it reports:
+On a synthetic world made from ``--seed`` (not 1000 or 2000, the worlds the shipped model was
+trained and selected on), with the shipped retrieval model (or ``--checkpoint``), it reports:
 
 - ``selected_precision``: per selection strategy, the fraction of selected response frames whose
   box holds the query's object (IoU >= 0.5 with the object's true box in that frame), over every
@@ -49,6 +49,8 @@ from egoloc.utils.io import write_json
 
 log = logging.getLogger("egoloc.benchmarks.retrieval")
 IOU = 0.5
+# the worlds the shipped model was trained and selected on (egoloc/assets/README.md)
+SEEN_SEEDS = (1000, 2000)
 
 
 def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
@@ -177,6 +179,8 @@ def speed_figures(
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(argv)
+    if args.seed in SEEN_SEEDS and args.checkpoint == str(DEFAULT_CHECKPOINT):
+        raise SystemExit(f"seed {args.seed} made the shipped model's training data: pick another")
     setup_logging()
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
