@@ -586,15 +586,17 @@ def load_model(config: LocateConfig) -> tuple[RetrievalModel, ModelInfo]:
     from egoloc.models.module import DEFAULT_CHECKPOINT, load_retrieval_model
 
     path = Path(config.model) if config.model else DEFAULT_CHECKPOINT
-    if not path.is_file():
+    try:
+        return load_retrieval_model(path, device=config.device), model_info(path)
+    except InputError as e:
         raise LocateError(
-            path,
-            None,
-            "a retrieval model checkpoint",
-            problem=f"The retrieval model {path} does not exist.",
+            e.source,
+            e.field,
+            e.expected,
+            e.got,
+            problem=f"The retrieval model {path} cannot be loaded ({e}).",
             advice="Pass a trained checkpoint with --model (docs/locate.md: getting a model).",
-        )
-    return load_retrieval_model(path, device=config.device), model_info(path)
+        ) from None
 
 
 # ------------------------------------------------------------------------------ stages
@@ -616,7 +618,7 @@ class _Steps:
             self.timings[name] = round(time.perf_counter() - t, 3)
 
 
-STEPS = ("decode", "poses", "scale", "retrieval", "localisation", "report")
+STEPS = ("decode", "models", "poses", "scale", "retrieval", "localisation", "report")
 
 
 def _decode(video: Path, out_dir: Path, config: LocateConfig) -> DecodedVideo:
@@ -771,27 +773,47 @@ def _query_frame(clip: DecodedVideo, poses: ClipPoses, requested: int) -> int:
     )
 
 
-def _metric_scale(
-    clip: DecodedVideo, poses: ClipPoses, query_frame: int, config: LocateConfig
-) -> tuple[float | None, str | None]:
-    """Metres per reconstruction unit from the depth network, or ``(None, why not)``."""
-    unknown = "reconstruction units, whose size in metres is unknown."
+def load_depth_network(config: LocateConfig) -> Any | None:
+    """The metric depth network of the settings, or ``None`` when none is given."""
     if not config.depth_model:
-        return (
-            None,
-            f"No metric depth network was given (--depth-model): distances are in {unknown}",
-        )
+        return None
     from egoloc.models.depth_net import load_depth_model
 
-    net = make_depth_source(
-        "network", model=load_depth_model(config.depth_model, device=config.device)
-    )
+    try:
+        return load_depth_model(config.depth_model, device=config.device)
+    except InputError as e:
+        raise LocateError(
+            e.source,
+            e.field,
+            e.expected,
+            e.got,
+            problem=f"The depth network {config.depth_model} cannot be loaded ({e}).",
+            advice="Give a Depth Anything V2 metric checkpoint with --depth-model, or leave it "
+            "out for an answer in reconstruction units.",
+        ) from None
+
+
+def metric_scale(
+    clip: DecodedVideo, poses: ClipPoses, query_frame: int, network: Any | None, frames: int
+) -> tuple[float | None, str | None]:
+    """Metres per reconstruction unit, or ``(None, why not)``.
+
+    Args:
+        clip: the decoded video.
+        poses: its poses.
+        query_frame: the scale is measured in this frame's reconstruction (model).
+        network: a metric depth network (``DepthNet``), or ``None``.
+        frames: how many posed frames, spread over the clip, it is measured on.
+    """
+    unknown = "reconstruction units, whose size in metres is unknown."
+    if network is None:
+        why = f"No metric depth network was given (--depth-model): distances are in {unknown}"
+        return None, why
     model_id = poses.model_id[poses.index(query_frame)]
-    frames = poses.frame_numbers[poses.posed & (poses.model_id == model_id)]
-    pick = frames[
-        np.linspace(0, frames.size - 1, min(config.scale_frames, frames.size)).astype(int)
-    ]
-    scale, n = estimate_scale(poses, net, ((int(f), clip.read(int(f))) for f in pick))
+    posed = poses.frame_numbers[poses.posed & (poses.model_id == model_id)]
+    pick = posed[np.linspace(0, posed.size - 1, min(frames, posed.size)).astype(int)]
+    source = make_depth_source("network", model=network)
+    scale, n = estimate_scale(poses, source, ((int(f), clip.read(int(f))) for f in pick))
     if scale is None:
         return (
             None,
@@ -900,6 +922,9 @@ def locate(
     with steps("decode"):
         clip = _decode(video, out_dir, config)
         requested = _requested_frame(clip, at_seconds, at_frame)
+    with steps("models"):  # before the long steps: a bad checkpoint is told at once
+        retrieval_model, info = model or load_model(config)
+        depth_net = load_depth_network(config)
     with steps("poses"):
         poses = _poses(clip, out_dir, config)
         qf = _query_frame(clip, poses, requested)
@@ -910,11 +935,10 @@ def locate(
             f"{qf} ({format_time(clip.times[qf])}), the last one before it that has."
         )
     with steps("scale"):
-        scale, no_scale = _metric_scale(clip, poses, qf, config)
+        scale, no_scale = metric_scale(clip, poses, qf, depth_net, config.scale_frames)
     if no_scale:
         notes.append(no_scale)
     with steps("retrieval"):
-        retrieval_model, info = model or load_model(config)
         response = _retrieve(retrieval_model, clip, photo, qf, out_dir, config)
     with steps("localisation"):
         location = None

@@ -339,3 +339,36 @@ def test_report_of_an_object_not_found(tmp_path):
     assert 'class="headline failed"' in text and "Not found" in text
     assert "synthetic world" not in text and "circled" not in text
     assert (tmp_path / "scene.ply").is_file() and (tmp_path / "map.png").is_file()
+
+
+def test_metric_scale_puts_the_answer_in_metres(tmp_path):
+    from egoloc.locate import ModelInfo, assemble_answer, load_depth_network, metric_scale
+    from egoloc.models.depth_net import load_depth_model
+    from egoloc.vq3d import LocalizationConfig, localize_query
+
+    clip, poses, response, target = _scene(tmp_path)
+    assert metric_scale(clip, poses, 11, None, 3)[0] is None
+    # a random network predicts a depth of about 9.4 m everywhere: the scale is that over the
+    # points' z-depths (2 to 5 units), whatever it means
+    net = load_depth_model(None, arch="dpt_small")
+    depth = float(np.median(net.predict(clip.read(0))))
+    scale, why = metric_scale(clip, poses, 11, net, 3)
+    assert why is None and depth / 5 < scale < depth / 2
+    response = response.select(LocateConfig().pipeline.peaks)
+    location = localize_query(response, poses, None, LocalizationConfig(method="triangulate"))
+    info = ModelInfo(tmp_path / "m.pt", "ego4d", False)
+    answer = assemble_answer(clip, poses, response, location, 11, 11, scale, info, [], tmp_path)
+    assert answer.units == "metres" and answer.metric_scale == scale
+    np.testing.assert_allclose(answer.vector, location.query * scale)
+    assert answer.direction.startswith(f"{np.linalg.norm(location.query) * scale:.2f} m ahead")
+    with pytest.raises(LocateError, match="depth network .* cannot be loaded") as e:
+        load_depth_network(LocateConfig(depth_model=str(tmp_path / "none.pth")))
+    assert e.value.exit_code == EXIT_BAD_INPUT
+
+
+def test_cli_missing_model(tmp_path, photo, capsys):
+    video = write_video([_textured(64, 96, i) for i in range(20)], tmp_path / "v.mp4", fps=5)
+    code, err = _run(
+        capsys, "--video", video, "--query", photo, "--model", tmp_path / "x.pt", "--out", tmp_path
+    )
+    assert code == EXIT_BAD_INPUT and "retrieval model" in err and "--model" in err
