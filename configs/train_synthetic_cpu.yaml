@@ -46,8 +46,8 @@ model:
     embed_dim: 256
     groups: 8
   crop:
-    context: 8
-    size: 64
+    context: 4
+    size: 32
   loss:
     iou_threshold: 0.5
     proposals_per_sample: 24

@@ -39,7 +39,7 @@ from egoloc.data.ego4d import FrameBox, QueryKey, load_vq2d
 from egoloc.data.frames import DEFAULT_PATTERN, FrameSource
 from egoloc.data.manifest import MANIFEST_NAME, Manifest
 from egoloc.errors import InputError
-from egoloc.models.cache import CachedSamples, FeatureCache, cache_fingerprint, fill_cache
+from egoloc.models.cache import CachedSamples, FeatureCache, cache_fingerprints, fill_cache
 from egoloc.models.detector import FrozenDetector
 
 log = logging.getLogger("egoloc.data.vq2d")
@@ -513,7 +513,7 @@ class VQ2DDataModule(LightningDataModule):
                 if proposals_per_sample is None:
                     raise ValueError("attach: proposals_per_sample is needed to fill the cache")
                 cache = FeatureCache(
-                    cache_fingerprint(ds, detector, proposals_per_sample),
+                    cache_fingerprints(ds, detector, proposals_per_sample),
                     self.cache_dir if self.cache == "disk" else None,
                     self.cache_dtype,
                 )

@@ -10,8 +10,9 @@ What is cached, per training set (all tensors of one entry in one dict):
 
 Features are stored in ``dtype`` (float16 halves the size) and come back as float32. The cache
 lives in memory, or on disk as one ``torch.save`` file per entry under
-``directory/<fingerprint>/``, where the fingerprint hashes the detector (config and weights),
-P, the crop settings and the sample list: a cache made with other settings is never read.
+``directory/<kind>-<fingerprint>/``, where the fingerprint hashes what that kind depends on (the
+detector's config and weights, P and the samples for frames; the detector and the crop settings
+for crops): a cache made with other settings is never read.
 Size: ``frames x P x C x S x S x bytes`` (+ one ``C x S x S`` per sample and crop variant);
 :meth:`FeatureCache.nbytes` reports it.
 """
@@ -44,27 +45,30 @@ class FeatureCache:
     """A store of named tensor dicts, in memory or on disk.
 
     Args:
-        fingerprint: identity of the settings the entries were made with.
-        directory: ``None`` for memory, else the folder holding ``<fingerprint>/``.
+        fingerprints: per kind of entry (the part of a name before ``/``), the identity of the
+            settings its entries were made with.
+        directory: ``None`` for memory, else the folder holding ``<kind>-<fingerprint>/``.
         dtype: ``"float16"`` or ``"float32"``, the storage type of features.
     """
 
     def __init__(
         self,
-        fingerprint: str,
+        fingerprints: dict[str, str],
         directory: str | os.PathLike[str] | None = None,
         dtype: str = "float16",
     ) -> None:
         if dtype not in DTYPES:
             raise ValueError(f"cache dtype must be one of {sorted(DTYPES)}, got {dtype!r}")
-        self.fingerprint = fingerprint
+        self.fingerprints = fingerprints
         self.dtype = DTYPES[dtype]
-        self.directory = None if directory is None else Path(directory) / fingerprint
+        self.directory = None if directory is None else Path(directory)
         self._memory: dict[str, dict[str, Tensor]] = {}
 
     def _file(self, name: str) -> Path:
         assert self.directory is not None
-        return self.directory / (name.replace("/", "__") + ".pt")
+        kind, _, rest = name.partition("/")
+        folder = f"{kind}-{self.fingerprints[kind]}"
+        return self.directory / folder / (rest.replace("/", "__") + ".pt")
 
     def __contains__(self, name: str) -> bool:
         return name in self._memory if self.directory is None else self._file(name).is_file()
@@ -95,27 +99,30 @@ class FeatureCache:
             return sum(
                 v.numel() * v.element_size() for e in self._memory.values() for v in e.values()
             )
-        return sum(f.stat().st_size for f in self.directory.glob("*.pt"))
+        folders = {f"{k}-{v}" for k, v in self.fingerprints.items()}
+        return sum(f.stat().st_size for d in folders for f in (self.directory / d).glob("*.pt"))
 
 
-def cache_fingerprint(
+def cache_fingerprints(
     dataset: VQ2DSamples, detector: FrozenDetector, proposals_per_sample: int
-) -> str:
-    """Hash of everything a cached entry depends on."""
-    samples = [(str(q.key), q.crop.frame_number, q.crop.xyxy.tolist()) for q in dataset.queries] + [
-        (s.query, s.box.frame_number, s.box.xyxy.tolist()) for s in dataset.samples
-    ]
-    return settings_hash(
-        detector.config,
-        detector.fingerprint,
-        proposals_per_sample,
+) -> dict[str, str]:
+    """Per kind of entry, a hash of everything its entries depend on: frame and ground-truth
+    entries on the detector, P and the samples; crop entries on the detector, the crop
+    settings and the queries (so changing the crop settings keeps the frames)."""
+    detector_id = (detector.config, detector.fingerprint)
+    samples = [(s.query, s.box.frame_number, s.box.xyxy.tolist()) for s in dataset.samples]
+    queries = [(str(q.key), q.crop.frame_number, q.crop.xyxy.tolist()) for q in dataset.queries]
+    frames = settings_hash(*detector_id, proposals_per_sample, queries, samples)
+    crops = settings_hash(
+        *detector_id,
         dataset.context,
         dataset.size,
         dataset.augment,
         dataset.crop_variants,
         dataset.seed,
-        samples,
+        queries,
     )
+    return {"frame": frames, "gt": frames, "crop": crops}
 
 
 def fill_cache(

@@ -283,6 +283,30 @@ class ProposalNet(nn.Module):
         _, losses = self.rpn(image_list, features, targets)
         return losses
 
+    def roi_features(self, p3: Tensor, boxes: list[Tensor]) -> Tensor:
+        """``(sum M_i, C, S, S)`` RoIAlign features on p3 of boxes ``(M_i, 4)`` given in the
+        pixels of the image p3 was computed from."""
+        return roi_align(
+            p3,
+            boxes,
+            output_size=self.config.roi_size,
+            spatial_scale=1.0 / P3_STRIDE,
+            sampling_ratio=2,
+            aligned=True,
+        )
+
+    def crop_features(self, crops: Tensor) -> Tensor:
+        """``(Q, C, S, S)`` features of whole crops ``(Q, 3, s, s)`` (float in [0, 1]): the
+        same normalisation and backbone as frames, RoIAlign over the whole crop on p3."""
+        q, _, h, w = crops.shape
+        mean = crops.new_tensor(IMAGENET_MEAN)[:, None, None]
+        std = crops.new_tensor(IMAGENET_STD)[:, None, None]
+        x = (crops - mean) / std
+        pad = self.transform.size_divisible
+        x = nn.functional.pad(x, (0, (-w) % pad, 0, (-h) % pad))
+        p3 = self.backbone(x)[self.config.p3_key]
+        return self.roi_features(p3, [crops.new_tensor([[0.0, 0.0, w, h]])] * q)
+
     def propose(
         self, images: list[Tensor]
     ) -> tuple[ImageList, dict[str, Tensor], list[Tensor], list[Tensor]]:
@@ -438,17 +462,6 @@ class FrozenDetector(nn.Module):
         """C, the channels of every feature."""
         return self.config.fpn_channels
 
-    def _roi_align(self, p3: Tensor, boxes: list[Tensor]) -> Tensor:
-        """``(sum M_i, C, S, S)`` features of boxes ``(M_i, 4)`` in resized pixels."""
-        return roi_align(
-            p3,
-            boxes,
-            output_size=self.config.roi_size,
-            spatial_scale=1.0 / P3_STRIDE,
-            sampling_ratio=2,
-            aligned=True,
-        )
-
     @torch.no_grad()
     def forward(
         self, images: list[Tensor], extra_boxes: list[Tensor] | None = None
@@ -478,14 +491,14 @@ class FrozenDetector(nn.Module):
             return b * b.new_tensor([s[1], s[0], s[1], s[0]])
 
         p3 = features[self.config.p3_key]
-        feats = list(self._roi_align(p3, boxes).split([len(b) for b in boxes]))
+        feats = list(self.net.roi_features(p3, boxes).split([len(b) for b in boxes]))
         extra = None
         if extra_boxes is not None:
             resized = [
                 to_resized(b.to(p3).reshape(-1, 4), s)
                 for b, s in zip(extra_boxes, scales, strict=True)
             ]
-            extra = list(self._roi_align(p3, resized).split([len(b) for b in resized]))
+            extra = list(self.net.roi_features(p3, resized).split([len(b) for b in resized]))
         return DetectorOutput(
             boxes=[to_original(b, s) for b, s in zip(boxes, scales, strict=True)],
             objectness=list(scores),
@@ -505,12 +518,4 @@ class FrozenDetector(nn.Module):
         """
         if crops.ndim != 4 or crops.shape[1] != 3:
             raise ValueError(f"crops: expected (Q, 3, s, s), got {tuple(crops.shape)}")
-        q, _, h, w = crops.shape
-        mean = crops.new_tensor(IMAGENET_MEAN)[:, None, None]
-        std = crops.new_tensor(IMAGENET_STD)[:, None, None]
-        x = (crops - mean) / std
-        pad = self.net.transform.size_divisible
-        x = nn.functional.pad(x, (0, (-w) % pad, 0, (-h) % pad))
-        p3 = self.net.backbone(x)[self.config.p3_key]
-        whole = crops.new_tensor([[0.0, 0.0, w, h]])
-        return self._roi_align(p3, [whole] * q)
+        return self.net.crop_features(crops)

@@ -6,6 +6,12 @@ network, backbone and RPN from scratch, on the per-frame object boxes of synthet
 paper uses the COCO detector. The architecture is the ``model.detector`` section of a training
 config (``configs/train_synthetic_cpu.yaml``), so the head's training and the detector agree.
 
+The proposals are class-agnostic; as COCO's classification training makes the paper's features
+tell things apart, an appearance loss makes these p3 features tell object instances apart: a
+training-only linear layer classifies which object of the training worlds a ground-truth RoI,
+or an augmented visual crop of it (the model's crop settings), shows. Only the backbone and the
+RPN are saved.
+
 Training: random square crops of the frames at their native scale (the internal resize is
 skipped: at inference a 480x360 frame is not resized either), horizontal flips and brightness
 jitter; a box enters the targets when its object is visible enough (``min_visible``) and both
@@ -23,6 +29,7 @@ import dataclasses
 import logging
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -30,12 +37,13 @@ import numpy as np
 import torch
 import yaml
 from torch import Tensor, nn
+from torchvision.models.detection._utils import Matcher
 from torchvision.models.detection.image_list import ImageList
 from torchvision.ops import box_iou
 from tqdm import tqdm
 
 from egoloc.data.manifest import Manifest
-from egoloc.data.vq2d import image_to_tensor
+from egoloc.data.vq2d import CropAugment, augment_crop, image_to_tensor
 from egoloc.errors import InputError
 from egoloc.models.detector import (
     DetectorConfig,
@@ -44,6 +52,7 @@ from egoloc.models.detector import (
     read_checkpoint,
     save_detector_checkpoint,
 )
+from egoloc.models.module import CropConfig
 
 log = logging.getLogger("egoloc.models.detector_train")
 
@@ -62,6 +71,17 @@ class DetectorTraining:
         min_visible: least visible fraction of an object to be a target.
         min_side: least side (pixels) of a target box.
         brightness: relative brightness jitter.
+        appearance_weight: weight of the appearance loss: the p3 RoI features of the objects,
+            in the frame and as augmented visual crops, classify which object instance they
+            show (a training-only linear layer). It plays the part of COCO's classification
+            training: without it p3 features hardly tell one object from another and the
+            Siamese head cannot generalise to new scenes. 0 trains the RPN alone.
+        fg_iou: anchor IoU at or above which an anchor is an RPN positive (torchvision: 0.7;
+            lower gives small objects more positive anchors).
+        bg_iou: anchor IoU below which an anchor is an RPN negative.
+        every: use every ``every``-th frame of each clip (memory: frames are held decoded).
+        save_every: write the checkpoint every this many steps (a killed run loses little;
+            ``--init`` continues from it).
         seed: seed of the initialisation and the sampling.
     """
 
@@ -74,15 +94,22 @@ class DetectorTraining:
     min_visible: float = 0.1
     min_side: float = 3.0
     brightness: float = 0.2
+    appearance_weight: float = 1.0
+    fg_iou: float = 0.7
+    bg_iou: float = 0.3
+    every: int = 1
+    save_every: int = 100
     seed: int = 0
 
 
 @dataclass
 class FrameTargets:
-    """A frame and its object boxes ``(G, 4)`` (x1, y1, x2, y2 pixels)."""
+    """A frame, its object boxes ``(G, 4)`` (x1, y1, x2, y2 pixels) and the objects' instance
+    indices ``(G,)`` (one per object of every scene of the training worlds)."""
 
     image: np.ndarray
     boxes: np.ndarray
+    ids: np.ndarray
 
 
 def load_frames(
@@ -92,6 +119,7 @@ def load_frames(
     from egoloc.data.synthetic.truth import load_clip_truth  # the synthetic world is optional
 
     out = []
+    instances: dict[tuple[str, str, int], int] = {}
     for root in datasets:
         manifest = Manifest.load(root)
         if manifest.ground_truth is None:
@@ -100,13 +128,22 @@ def load_frames(
         for clip in tqdm(clips, desc=f"reading {Path(root).name}"):
             truth = load_clip_truth(manifest, clip)
             for f in range(0, truth.n_frames, every):
-                boxes = [
-                    b
-                    for b, vis in truth.boxes(f).values()
+                seen = [
+                    (k, b)
+                    for k, (b, vis) in truth.boxes(f).items()
                     if vis >= min_visible and min(b[2] - b[0], b[3] - b[1]) >= min_side
                 ]
-                image = manifest.frames.read(clip, f)
-                out.append(FrameTargets(image, np.array(boxes, dtype=np.float32).reshape(-1, 4)))
+                ids = [
+                    instances.setdefault((str(root), truth.scan_uid, k), len(instances))
+                    for k, _ in seen
+                ]
+                out.append(
+                    FrameTargets(
+                        manifest.frames.read(clip, f),
+                        np.array([b for _, b in seen], dtype=np.float32).reshape(-1, 4),
+                        np.array(ids, dtype=np.int64),
+                    )
+                )
     if not out:
         raise InputError(", ".join(map(str, datasets)), None, "synthetic worlds with frames")
     return out
@@ -114,8 +151,9 @@ def load_frames(
 
 def _sample(
     frame: FrameTargets, cfg: DetectorTraining, rng: np.random.Generator
-) -> tuple[Tensor, Tensor]:
-    """A random crop ``(3, c, c)`` of a frame (flipped, brightened) and its boxes ``(G, 4)``."""
+) -> tuple[Tensor, Tensor, Tensor]:
+    """A random crop ``(3, c, c)`` of a frame (flipped, brightened), its boxes ``(G, 4)`` and
+    their instance indices ``(G,)``."""
     h, w = frame.image.shape[:2]
     c = min(cfg.crop, h, w)
     x0, y0 = int(rng.integers(0, w - c + 1)), int(rng.integers(0, h - c + 1))
@@ -131,7 +169,36 @@ def _sample(
         boxes = np.stack([c - boxes[:, 2], boxes[:, 1], c - boxes[:, 0], boxes[:, 3]], axis=1)
     tensor = image_to_tensor(np.ascontiguousarray(image))
     tensor = (tensor * (1 + cfg.brightness * rng.uniform(-1, 1))).clamp_(0, 1)
-    return tensor, torch.from_numpy(boxes.reshape(-1, 4).astype(np.float32))
+    boxes = torch.from_numpy(boxes.reshape(-1, 4).astype(np.float32))
+    return tensor, boxes, torch.from_numpy(frame.ids[keep])
+
+
+def _crop_views(
+    frames: list[FrameTargets], crop: CropConfig, count: int, rng: np.random.Generator
+) -> tuple[Tensor, Tensor]:
+    """``count`` augmented visual crops ``(n, 3, s, s)`` of objects of ``frames`` (boxes of at
+    least 6 px) and their instance indices ``(n,)``."""
+    pool = [(f, g) for f in frames for g in range(len(f.ids)) if min(_sides(f.boxes[g])) >= 6]
+    if not pool:
+        return torch.zeros(0, 3, crop.size, crop.size), torch.zeros(0, dtype=torch.int64)
+    picks = rng.choice(len(pool), size=min(count, len(pool)), replace=False)
+    crops = [
+        augment_crop(
+            pool[i][0].image,
+            pool[i][0].boxes[pool[i][1]],
+            crop.context,
+            crop.size,
+            CropAugment(),
+            rng,
+        )
+        for i in picks
+    ]
+    ids = torch.tensor([int(pool[i][0].ids[pool[i][1]]) for i in picks])
+    return torch.stack(crops), ids
+
+
+def _sides(box: np.ndarray) -> tuple[float, float]:
+    return float(box[2] - box[0]), float(box[3] - box[1])
 
 
 def proposal_recall(
@@ -163,16 +230,26 @@ def train_detector(
     cfg: DetectorTraining,
     val: list[FrameTargets] | None = None,
     init: str | Path | None = None,
+    save: Callable[[ProposalNet, dict[str, float]], object] | None = None,
+    crop: CropConfig | None = None,
 ) -> tuple[ProposalNet, dict[str, float]]:
     """Train backbone + RPN, from scratch or from the detector checkpoint ``init`` (a further
-    round of training with a fresh schedule); return the network and its figures."""
+    round of training with a fresh schedule); return the network and its figures.
+    ``save(net, figures)`` is called every ``cfg.save_every`` steps; ``crop`` is the visual
+    crop preprocessing of the appearance loss (the head's settings)."""
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     net = ProposalNet(config, norm_layer=nn.BatchNorm2d)
     if init is not None:
         load_detector_weights(net, str(init))
+    net.rpn.proposal_matcher = Matcher(cfg.fg_iou, cfg.bg_iou, allow_low_quality_matches=True)
     net.train()
-    opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    crop = crop or CropConfig()
+    n_ids = 1 + max((int(f.ids.max()) for f in train if len(f.ids)), default=0)
+    # training only: instances from their p3 features, in the frame and as visual crops
+    classifier = nn.Linear(config.fpn_channels * config.roi_size**2, n_ids)
+    params = [*net.parameters(), *classifier.parameters()]
+    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
 
     def factor(step: int) -> float:
         if step < cfg.warmup_steps:
@@ -186,7 +263,7 @@ def train_detector(
     start = time.perf_counter()
     bar = tqdm(range(cfg.steps), desc="training detector")
     smooth = None
-    for _ in bar:
+    for step in bar:
         picks = rng.integers(0, len(train), size=cfg.batch_size)
         samples = [_sample(train[i], cfg, rng) for i in picks]
         x = torch.stack([(s[0] - mean) / std for s in samples])
@@ -194,13 +271,28 @@ def train_detector(
         features = net.backbone(x)
         _, losses = net.rpn(images, features, [{"boxes": s[1]} for s in samples])
         loss = losses["loss_objectness"] + losses["loss_rpn_box_reg"]
+        appearance = loss.new_zeros(())
+        if cfg.appearance_weight > 0:
+            feats = [net.roi_features(features[config.p3_key], [s[1] for s in samples])]
+            ids = [torch.cat([s[2] for s in samples])]
+            crops, crop_ids = _crop_views([train[i] for i in picks], crop, cfg.batch_size * 2, rng)
+            if len(crops):
+                feats.append(net.crop_features(crops))
+                ids.append(crop_ids)
+            feats_all, ids_all = torch.cat(feats), torch.cat(ids)
+            if len(ids_all):
+                logits = classifier(feats_all.flatten(1))
+                appearance = nn.functional.cross_entropy(logits, ids_all)
+                loss = loss + cfg.appearance_weight * appearance
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
         sched.step()
         value = float(loss.detach())
         smooth = value if smooth is None else 0.95 * smooth + 0.05 * value
-        bar.set_postfix(loss=f"{smooth:.3f}")
+        bar.set_postfix(loss=f"{smooth:.3f}", appearance=f"{float(appearance.detach()):.2f}")
+        if save is not None and (step + 1) % cfg.save_every == 0 and step + 1 < cfg.steps:
+            save(net, {"train_seconds": time.perf_counter() - start, "steps_done": step + 1})
     figures = {"train_seconds": time.perf_counter() - start, "final_loss": float(smooth or 0.0)}
     if val:
         figures["val_proposal_recall"] = proposal_recall(net, val)
@@ -208,22 +300,29 @@ def train_detector(
     return net, figures
 
 
-def detector_config_from_yaml(path: str | Path) -> DetectorConfig:
-    """The ``model.detector`` section of a training config (its ``weights`` ignored)."""
+def configs_from_yaml(path: str | Path) -> tuple[DetectorConfig, CropConfig]:
+    """The ``model.detector`` (its ``weights`` ignored) and ``model.crop`` sections of a
+    training config."""
     try:
         data = yaml.safe_load(Path(path).read_text())
     except FileNotFoundError:
         raise InputError(path, None, "an existing YAML training config") from None
     except yaml.YAMLError as e:
         raise InputError(path, None, "valid YAML", str(e)) from None
-    section = (data or {}).get("model", {}).get("detector")
-    if not isinstance(section, dict):
-        raise InputError(path, "model.detector", "the detector settings (a mapping)", section)
-    names = {f.name for f in dataclasses.fields(DetectorConfig)}
-    unknown = sorted(set(section) - names)
-    if unknown:
-        raise InputError(path, f"model.detector.{unknown[0]}", f"one of {sorted(names)}")
-    return DetectorConfig(**{**section, "weights": None})
+    model = (data or {}).get("model", {})
+    out = []
+    for key, cls in (("detector", DetectorConfig), ("crop", CropConfig)):
+        section = model.get(key, {})
+        if not isinstance(section, dict):
+            raise InputError(path, f"model.{key}", "a mapping of settings", section)
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(section) - names)
+        if unknown:
+            raise InputError(path, f"model.{key}.{unknown[0]}", f"one of {sorted(names)}")
+        out.append(cls(**section))
+    detector, crop = out
+    detector.weights = None
+    return detector, crop
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -251,20 +350,27 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     torch.set_num_threads(args.threads)
-    config = detector_config_from_yaml(args.config)
-    cfg = DetectorTraining(
-        **{f.name: getattr(args, f.name) for f in dataclasses.fields(DetectorTraining)}
-    )
-    train = load_frames(args.data, cfg.min_visible, cfg.min_side)
+    config, crop = configs_from_yaml(args.config)
+    fields = dataclasses.fields(DetectorTraining)
+    cfg = DetectorTraining(**{f.name: getattr(args, f.name) for f in fields})
+    train = load_frames(args.data, cfg.min_visible, cfg.min_side, cfg.every)
     val = load_frames(args.val, cfg.min_visible, cfg.min_side) if args.val else None
     log.info("training frames: %d (%d boxes)", len(train), sum(len(f.boxes) for f in train))
-    net, figures = train_detector(config, train, cfg, val, args.init)
     rounds = [dataclasses.asdict(cfg)]
+    seconds_before = 0.0
     if args.init is not None:  # keep the history: total steps and seconds over every round
         before, _ = read_checkpoint(Path(args.init))
         rounds = before.get("training_rounds", [before.get("training", {})]) + rounds
-        figures["train_seconds"] += before.get("figures", {}).get("train_seconds", 0.0)
-    figures["steps"] = sum(r.get("steps", 0) for r in rounds)
-    out = save_detector_checkpoint(args.out, net, training_rounds=rounds, figures=figures)
+        seconds_before = before.get("figures", {}).get("train_seconds", 0.0)
+
+    def save(net: ProposalNet, figures: dict[str, float]) -> Path:
+        figures = {**figures, "train_seconds": figures["train_seconds"] + seconds_before}
+        figures["steps"] = sum(r.get("steps", 0) for r in rounds[:-1]) + figures.get(
+            "steps_done", cfg.steps
+        )
+        return save_detector_checkpoint(args.out, net, training_rounds=rounds, figures=figures)
+
+    net, figures = train_detector(config, train, cfg, val, args.init, save, crop)
+    out = save(net, figures)
     print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB): {figures}")
     return 0

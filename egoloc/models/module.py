@@ -241,7 +241,9 @@ class SiameseModule(LightningModule):
         cand_feats = torch.cat(
             [torch.cat([f, g[None]]) for f, g in zip(feats, gt_feats, strict=True)]
         )
-        logits = self.head.logits(self.head.embed(crop_feats), self.head.embed(cand_feats))
+        # one embedding pass for crops and candidates: they share the batch statistics
+        emb = self.head.embed(torch.cat([crop_feats, cand_feats]))
+        logits = self.head.logits(emb[: len(crop_feats)], emb[len(crop_feats) :])
         labels = label_matrix(
             cand_boxes,
             batch["gt_box"],

@@ -1,14 +1,20 @@
 """The Siamese head: one projection shared by the visual crop and the proposals, then a
 bilinear similarity.
 
-``embed`` maps RoI features ``(N, C, S, S)`` to embeddings ``(N, D)``: an optional 1x1
-convolution to the block width, four residual blocks (two 3x3 convolutions with GroupNorm each),
-global average pooling, and a two-layer MLP with ReLU (hidden size 1024 in the paper).
-``logits(q, p) = q W p^T + b`` (a bilinear form with bias) and the score is its sigmoid, in
-``[0, 1]``. Scoring Q queries against one frame's N proposals embeds the proposals once and
-costs one ``(Q, D) x (D, N)`` product after that. GroupNorm makes an embedding independent of
-what else is in the batch, so crops and proposals may be embedded separately, in training and
-at inference alike.
+``embed`` maps RoI features ``(N, C, S, S)`` to unit embeddings ``(N, D)``: an optional 1x1
+convolution to the block width, four residual blocks (two 3x3 convolutions with GroupNorm each,
+the second GroupNorm starting at zero so a block starts as the identity), global average
+pooling, a two-layer MLP with ReLU (hidden size 1024 in the paper), a BatchNorm without affine
+parameters that removes the component all embeddings share, and L2 normalisation.
+``logits(q, p) = s * q W p^T + b``: a bilinear form (W starts as the identity, i.e. cosine
+similarity) with a learnt scale ``s`` and a bias ``b``; the score is its sigmoid, in ``[0, 1]``.
+Scoring Q queries against one frame's N proposals embeds the proposals once and costs one
+``(Q, D) x (D, N)`` product after that.
+
+In training mode the BatchNorm uses the statistics of the batch, so crops and proposals of a
+training batch are embedded in one call (:meth:`SiameseHead.forward` and the training loss do);
+in eval mode (inference) it uses its running statistics and an embedding depends on its RoI
+alone.
 """
 
 from __future__ import annotations
@@ -93,10 +99,13 @@ class SiameseHead(nn.Module):
             nn.ReLU(inplace=True),
             nn.Linear(config.hidden, config.embed_dim),
         )
+        # removes the component every embedding shares (ReLU features are all positive), so
+        # that cosine similarities spread over [-1, 1] from the start
+        self.center = nn.BatchNorm1d(config.embed_dim, affine=False)
         d = config.embed_dim
-        self.bilinear = nn.Parameter(
-            torch.empty(d, d).uniform_(-1 / math.sqrt(d), 1 / math.sqrt(d))
-        )
+        # W starts as the identity (cosine similarity); the scale is learnt in log space
+        self.bilinear = nn.Parameter(torch.eye(d) + torch.randn(d, d) / (10 * math.sqrt(d)))
+        self.log_scale = nn.Parameter(torch.tensor(math.log(5.0)))
         self.bias = nn.Parameter(torch.zeros(()))
 
     def embed(self, roi_feats: Tensor) -> Tensor:
@@ -114,7 +123,7 @@ class SiameseHead(nn.Module):
                 f"{tuple(roi_feats.shape)}"
             )
         x = self.blocks(self.stem(roi_feats))
-        return self.mlp(x.mean(dim=(2, 3)))
+        return nn.functional.normalize(self.center(self.mlp(x.mean(dim=(2, 3)))), dim=1)
 
     def logits(self, query_emb: Tensor, prop_emb: Tensor) -> Tensor:
         """Bilinear similarity with bias of every query against every proposal.
@@ -126,7 +135,7 @@ class SiameseHead(nn.Module):
         Returns:
             ``(Q, N)`` logits (the score is their sigmoid).
         """
-        return (query_emb @ self.bilinear) @ prop_emb.T + self.bias
+        return self.log_scale.exp() * (query_emb @ self.bilinear) @ prop_emb.T + self.bias
 
     def forward(self, crop_feats: Tensor, prop_feats: Tensor) -> Tensor:
         """Score each sample's proposals against its own crop.
@@ -141,6 +150,7 @@ class SiameseHead(nn.Module):
         b, k = prop_feats.shape[:2]
         if crop_feats.shape[0] != b:
             raise ValueError(f"crop_feats has {crop_feats.shape[0]} samples, prop_feats {b}")
-        q = self.embed(crop_feats) @ self.bilinear  # (B, D)
-        p = self.embed(prop_feats.flatten(0, 1)).view(b, k, -1)  # (B, K, D)
+        emb = self.embed(torch.cat([crop_feats, prop_feats.flatten(0, 1)]))
+        q = self.log_scale.exp() * emb[:b] @ self.bilinear  # (B, D)
+        p = emb[b:].view(b, k, -1)  # (B, K, D)
         return torch.sigmoid(torch.einsum("bd,bkd->bk", q, p) + self.bias)

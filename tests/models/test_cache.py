@@ -80,8 +80,16 @@ def test_disk_cache_is_reused(tiny_world, tiny_configs, tmp_path, monkeypatch):
     again = collate([dm.datasets["train"].get(i, v) for i, v in PICK])
     assert not calls and sorted(tmp_path.rglob("*.pt")) == files
     torch.testing.assert_close(again["prop_feats"], first["prop_feats"])
+    # other crop settings keep the frames and compute new crops only
+    monkeypatch.undo()
+    dm.attach(6, 32, model.detector, model.loss_config.proposals_per_sample)
+    crops = sorted(tmp_path.glob("crop-*"))
+    assert len(crops) == 2 and len(sorted(tmp_path.rglob("*.pt"))) > len(files)
+    assert {p for p in tmp_path.rglob("*.pt") if not p.parent.name.startswith("crop-")} == {
+        p for p in files if not p.parent.name.startswith("crop-")
+    }
 
 
 def test_unknown_dtype_is_refused():
     with pytest.raises(ValueError, match="dtype"):
-        FeatureCache("x", dtype="int8")
+        FeatureCache({"frame": "x"}, dtype="int8")

@@ -15,7 +15,7 @@ from egoloc.models.detector_train import (
     DetectorTraining,
     FrameTargets,
     _sample,
-    detector_config_from_yaml,
+    configs_from_yaml,
     load_frames,
     proposal_recall,
     train_detector,
@@ -24,34 +24,35 @@ from egoloc.models.detector_train import (
 REPO = Path(__file__).resolve().parents[2]
 
 
-def white_boxes(boxes: list[list[int]], h: int = 80, w: int = 100) -> FrameTargets:
+def grey_boxes(boxes: list[list[int]], h: int = 80, w: int = 100) -> FrameTargets:
     image = np.zeros((h, w, 3), dtype=np.uint8)
-    for x1, y1, x2, y2 in boxes:
-        image[y1:y2, x1:x2] = 255
-    return FrameTargets(image, np.array(boxes, dtype=np.float32))
+    for g, (x1, y1, x2, y2) in enumerate(boxes):
+        image[y1:y2, x1:x2] = 255 - 60 * g  # object g has its own grey level
+    return FrameTargets(image, np.array(boxes, dtype=np.float32), np.arange(len(boxes)))
 
 
 def test_crops_keep_boxes_on_their_objects():
-    frame = white_boxes([[10, 10, 30, 30], [60, 40, 90, 70], [0, 70, 4, 80]])
+    frame = grey_boxes([[10, 10, 30, 30], [60, 40, 90, 70], [0, 70, 4, 80]])
     cfg = DetectorTraining(crop=48, brightness=0.0, min_side=3.0)
     rng = np.random.default_rng(0)
     kept = 0
     for _ in range(40):
-        image, boxes = _sample(frame, cfg, rng)
-        assert image.shape == (3, 48, 48)
+        image, boxes, ids = _sample(frame, cfg, rng)
+        assert image.shape == (3, 48, 48) and ids.shape == (len(boxes),)
         # every white pixel belongs to some box, and every box is (mostly) white
-        white = image[0] > 0.5
-        for x1, y1, x2, y2 in boxes.round().int().tolist():
+        for (x1, y1, x2, y2), g in zip(boxes.round().int().tolist(), ids.tolist(), strict=True):
             assert 0 <= x1 < x2 <= 48 and 0 <= y1 < y2 <= 48
             assert min(x2 - x1, y2 - y1) >= 3
-            assert white[y1:y2, x1:x2].float().mean() > 0.99
+            # the box covers its own object (and keeps its instance index)
+            inside = image[0, y1:y2, x1:x2] * 255
+            assert torch.allclose(inside, torch.full_like(inside, 255 - 60 * g), atol=1)
         kept += len(boxes)
     assert kept > 0
 
 
 def test_short_training_checkpoint_loads_frozen(tmp_path, tiny_configs):
     config = tiny_configs[0]
-    frames = [white_boxes([[10, 10, 30, 30], [60, 40, 90, 70]]) for _ in range(3)]
+    frames = [grey_boxes([[10, 10, 30, 30], [60, 40, 90, 70]]) for _ in range(3)]
     cfg = DetectorTraining(steps=2, batch_size=2, crop=64, warmup_steps=1)
     net, figures = train_detector(config, frames, cfg, val=frames[:1])
     assert 0.0 <= figures["val_proposal_recall"] <= 1.0 and figures["train_seconds"] > 0
@@ -71,13 +72,13 @@ def test_short_training_checkpoint_loads_frozen(tmp_path, tiny_configs):
 
 
 def test_config_from_yaml(tmp_path):
-    cfg = detector_config_from_yaml(REPO / "configs" / "train_synthetic_cpu.yaml")
-    assert cfg.weights is None and cfg.p3_key == "1"
+    cfg, crop = configs_from_yaml(REPO / "configs" / "train_synthetic_cpu.yaml")
+    assert cfg.weights is None and cfg.p3_key == "1" and crop.size > 0
     (tmp_path / "bad.yaml").write_text("model: {detector: {backbone: resnet18, colour: 3}}")
     with pytest.raises(InputError, match="colour"):
-        detector_config_from_yaml(tmp_path / "bad.yaml")
+        configs_from_yaml(tmp_path / "bad.yaml")
     with pytest.raises(InputError, match="existing"):
-        detector_config_from_yaml(tmp_path / "missing.yaml")
+        configs_from_yaml(tmp_path / "missing.yaml")
 
 
 @pytest.mark.slow

@@ -25,6 +25,7 @@ def test_shapes_and_score_range(head):
 
 
 def test_forward_is_sigmoid_of_pairwise_logits(head):
+    head.eval()  # inference: an embedding depends on its RoI alone
     crops, props = torch.randn(2, 16, 5, 5), torch.randn(2, 4, 16, 5, 5)
     scores = head(crops, props)
     for b in range(2):
@@ -33,7 +34,9 @@ def test_forward_is_sigmoid_of_pairwise_logits(head):
 
 
 def test_embedding_does_not_depend_on_the_batch(head):
-    """Embedding proposals once and scoring many queries equals scoring each alone."""
+    """At inference, embedding proposals once and scoring many queries equals scoring each
+    alone."""
+    head.eval()
     props = torch.randn(9, 16, 5, 5)
     queries = torch.randn(4, 16, 5, 5)
     together = head.logits(head.embed(queries), head.embed(props))
@@ -46,9 +49,18 @@ def test_bilinear_with_bias_known_answer(head):
     with torch.no_grad():
         head.bilinear.copy_(torch.eye(12) * 2.0)
         head.bias.fill_(-1.0)
+        head.log_scale.fill_(0.0)  # scale 1
     q, p = torch.zeros(1, 12), torch.zeros(2, 12)
     q[0, 0], p[0, 0], p[1, 1] = 1.0, 3.0, 5.0
     torch.testing.assert_close(head.logits(q, p), torch.tensor([[5.0, -1.0]]))
+
+
+def test_embeddings_are_unit_vectors_spread_from_the_start(head):
+    head.train()
+    emb = head.embed(torch.randn(64, 16, 5, 5).abs())  # positive features share a component
+    torch.testing.assert_close(emb.norm(dim=1), torch.ones(64))
+    cos = emb @ emb.T
+    assert float(cos[~torch.eye(64, dtype=torch.bool)].mean().abs()) < 0.1
 
 
 def test_gradients_reach_every_parameter(head):
