@@ -28,7 +28,7 @@ from tqdm.auto import tqdm
 from egoloc.cli import setup_logging
 from egoloc.data.ego4d import fill_vq3d_template
 from egoloc.data.manifest import Manifest
-from egoloc.errors import EgolocError
+from egoloc.errors import EgolocError, InputError
 from egoloc.evaluation import evaluate
 from egoloc.pipeline import (
     ClipResult,
@@ -105,6 +105,17 @@ def main(
         ``{"table", "metrics", "complete", "out", ...}``.
     """
     out = Path(out)
+    if not merge:
+        from egoloc.models.module import DEFAULT_CHECKPOINT
+
+        model = Path(model or DEFAULT_CHECKPOINT)
+        if not model.is_file():  # told before minutes of world making and SfM
+            raise InputError(
+                model,
+                None,
+                "a retrieval model checkpoint (pass --model, or build the shipped synthetic "
+                "one with the recipe in egoloc/assets/README.md)",
+            )
     if data is None:
         data = default_world(out, world_seed)
     manifest = Manifest.load(data)
@@ -144,10 +155,10 @@ def _infer_shard(
     depth_weights: Path | None,
     settings: dict[str, Any],
 ) -> list[ClipResult]:
-    from egoloc.models.module import DEFAULT_CHECKPOINT, load_retrieval_model
+    from egoloc.models.module import load_retrieval_model
 
     clips = shard(dataset.clips(), num_shards, shard_index)
-    model = load_retrieval_model(model_path or DEFAULT_CHECKPOINT, device=device)
+    model = load_retrieval_model(model_path, device=device)
     depth_model = None
     if "network" in config.localization.depth and config.localization.method == "backproject":
         from egoloc.models.depth_net import load_depth_model

@@ -157,8 +157,12 @@ def test_settings_change_reruns_only_localisation_and_cli_reports(sharded_run, c
 
 def test_bad_dataset_and_shard_settings_are_clear_errors(tmp_path, capsys):
     infer = _infer_module()
-    assert infer.cli(["--data", str(tmp_path / "nowhere")]) == 2
+    model = tiny_model(tmp_path / "model.pt")
+    assert infer.cli(["--data", str(tmp_path / "nowhere"), "--model", str(model)]) == 2
     assert "nowhere" in capsys.readouterr().err
+    # a missing model is told at once, before any world is made
+    assert infer.cli(["--out", str(tmp_path / "o"), "--model", str(tmp_path / "none.pt")]) == 2
+    assert "none.pt" in capsys.readouterr().err and not (tmp_path / "o" / "world").exists()
     from egoloc.errors import InputError
     from egoloc.pipeline import shard
 
