@@ -373,9 +373,12 @@ def _read_model_file(path: Path) -> dict[str, Any]:
 
 
 def _head_weights(path: Path, data: dict[str, Any], head: SiameseHead) -> dict[str, Tensor]:
-    """The head weights of a checkpoint, as float32, checked against ``head``'s shape."""
+    """The head weights of a checkpoint, floating ones as float32 (counters such as
+    BatchNorm's ``num_batches_tracked`` keep their integer type), checked against ``head``."""
     state = {
-        k[len("head.") :]: v.float() for k, v in data["state_dict"].items() if k.startswith("head.")
+        k[len("head.") :]: v.float() if v.is_floating_point() else v
+        for k, v in data["state_dict"].items()
+        if k.startswith("head.")
     }
     own = head.state_dict()
     if state.keys() != own.keys() or any(state[k].shape != own[k].shape for k in own):

@@ -131,7 +131,8 @@ def test_fit_resume_validate_export_load_finetune(tiny_world, tiny_configs, tmp_
     assert slim.stat().st_size < (ckpts / "last.ckpt").stat().st_size
     exported = load_retrieval_model(slim)
     torch.testing.assert_close(
-        exported.head.state_dict(), {k: v.half().float() for k, v in head.items()}
+        exported.head.state_dict(),
+        {k: v.half().float() if v.is_floating_point() else v for k, v in head.items()},
     )
     tuned = SiameseModule(*tiny_configs, init_from=str(slim))
     torch.testing.assert_close(tuned.head.state_dict(), exported.head.state_dict())
