@@ -125,11 +125,17 @@ class LocateError(InputError):
         self.args = (f"{problem} What to try: {advice}",)
 
 
+FOUND_SCORE = 0.5
+"""A peak whose smoothed score is below this is not a sighting: the head's own decision
+boundary (its scores are the sigmoid of a logit trained with binary cross-entropy)."""
+
+
 def default_pipeline() -> PipelineConfig:
-    """The pipeline settings of ``locate``: peak windows and triangulation (see
-    :class:`LocateConfig`); SfM, scoring and aggregation as the VQ3D pipeline's."""
+    """The pipeline settings of ``locate``: peak windows of sightings scoring at least
+    :data:`FOUND_SCORE`, and triangulation (see :class:`LocateConfig`); SfM, scoring and
+    aggregation as the VQ3D pipeline's."""
     return PipelineConfig(
-        peaks=PeakConfig(strategy="peak_window"),
+        peaks=PeakConfig(strategy="peak_window", score_threshold=FOUND_SCORE),
         localization=LocalizationConfig(method="triangulate"),
     )
 
@@ -156,8 +162,9 @@ class LocateConfig:
         device: where the networks run.
         decoder: ``"auto"``, ``"pyav"`` or ``"opencv"``.
         pipeline: the VQ3D pipeline's settings (SfM, scoring, peaks, localisation). The
-            default (:func:`default_pipeline`) grows every peak into its window of frames and
-            triangulates the box centres of those views, which needs no depth at all.
+            default (:func:`default_pipeline`) keeps the peaks scoring at least
+            :data:`FOUND_SCORE` (none: the object was not found), grows each into its window of
+            frames and triangulates the box centres of those views, which needs no depth.
         fallback: when the localisation method gives no point (too little parallax for
             triangulation, no SfM point in the box for back-projection), try the other one.
         report: write the HTML report, the map and the PLY.

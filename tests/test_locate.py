@@ -4,6 +4,7 @@ end (slow)."""
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -246,13 +247,13 @@ def test_query_time_outside_the_video(tmp_path, photo):
         locate(video, photo, tmp_path / "o", LocateConfig(progress=False), at_seconds=60.0)
 
 
-def test_cli_static_video_cannot_be_reconstructed(tmp_path, photo, capsys):
+def test_static_video_cannot_be_reconstructed(tmp_path, photo):
     """A camera that never moves: no parallax, no reconstruction (about 2 s)."""
     still = _textured(120, 160)
     video = write_video([still] * 30, tmp_path / "tripod.mp4", fps=5)
-    code, err = _run(capsys, "--video", video, "--query", photo, "--out", tmp_path / "o")
-    assert code == EXIT_NO_RECONSTRUCTION
-    assert "could not be reconstructed" in err and "Move the camera" in err
+    with pytest.raises(LocateError, match="could not be reconstructed") as e:
+        locate(video, photo, tmp_path / "o", LocateConfig(progress=False), model=_random_model())
+    assert e.value.exit_code == EXIT_NO_RECONSTRUCTION and "Move the camera" in e.value.advice
 
 
 # ------------------------------------------------------------------------------ report
@@ -372,3 +373,169 @@ def test_cli_missing_model(tmp_path, photo, capsys):
         capsys, "--video", video, "--query", photo, "--model", tmp_path / "x.pt", "--out", tmp_path
     )
     assert code == EXIT_BAD_INPUT and "retrieval model" in err and "--model" in err
+
+
+# ------------------------------------------------------------------------------ end to end
+
+# A seeded synthetic clip whose walk pycolmap reconstructs (40 frames, 320x240, 8 s at 5 fps).
+E2E_SEED = 3
+E2E_SETTINGS = dict(
+    scenes=1, clips_per_scene=1, frames=40, queries_per_clip=3, width=320, height=240,
+    renderings_per_scan=0,
+)  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def synthetic_case(tmp_path_factory):
+    """A synthetic clip encoded as an mp4, the photo of one queried object (its visual crop),
+    the truth (the object's centre in the query camera's frame, the true poses) and one output
+    folder shared by the tests, so the clip is decoded and reconstructed once."""
+    from egoloc.data.ego4d import load_vq2d
+    from egoloc.data.synthetic.export import WorldSettings, generate_world
+    from egoloc.data.synthetic.truth import load_clip_truth, query_object
+    from egoloc.geometry.localize import to_camera_frame
+
+    root = tmp_path_factory.mktemp("locate_e2e")
+    manifest = generate_world(root / "world", E2E_SEED, WorldSettings(**E2E_SETTINGS))
+    queries = list(load_vq2d(manifest.vq2d).by_key.values())
+    # the query with the longest response track: the object is well seen before the query
+    query = max(queries, key=lambda q: (len(q.response_track), q.key.qset_id))
+    clip_uid = query.key.clip_uid
+    truth = load_clip_truth(manifest, clip_uid)
+    frames = [manifest.frames.read(clip_uid, f) for f in manifest.frames.frame_numbers(clip_uid)]
+    video = write_video(frames, root / "walk.mp4", fps=5)
+    x1, y1, x2, y2 = np.round(query.visual_crop.xyxy).astype(int)
+    photo = _write(root / "photo.png", frames[query.visual_crop.frame_number][y1:y2, x1:x2])
+    centre = truth.object(query_object(manifest, query.key)).centre
+    vector = to_camera_frame(centre, truth.T_world_cam[query.query_frame])
+    return {
+        "video": video, "photo": photo, "query": query, "truth": truth, "vector": vector,
+        "out": root / "out",
+    }  # fmt: skip
+
+
+def _random_model(bias: float = 0.0):
+    """A small randomly initialised detector and head: the plumbing does not depend on what a
+    model has learnt. A very negative ``bias`` makes a head that recognises nothing."""
+    import torch
+
+    from egoloc.locate import ModelInfo
+    from egoloc.models.detector import DetectorConfig, FrozenDetector
+    from egoloc.models.module import CropConfig, RetrievalModel
+    from egoloc.models.siamese import HeadConfig, SiameseHead
+
+    torch.manual_seed(0)
+    detector = FrozenDetector(
+        DetectorConfig(
+            backbone="resnet18", weights=None, num_proposals=32, roi_size=4, min_size=240,
+            max_size=320, fpn_channels=16, returned_layers=(1, 2), anchor_sizes=(8, 16, 32),
+        )
+    )  # fmt: skip
+    head = SiameseHead(
+        HeadConfig(in_channels=16, channels=16, num_blocks=1, hidden=16, embed_dim=8, groups=4)
+    )
+    with torch.no_grad():
+        head.bias.fill_(bias)
+    model = RetrievalModel(detector, head, CropConfig(context=4, size=32)).eval()
+    return model, ModelInfo(Path("random.pt"), "nothing (random weights)", False)
+
+
+@pytest.mark.slow
+def test_every_stage_runs_on_a_synthetic_video(synthetic_case):
+    """Decoding, self-calibration, SfM, one-pass retrieval, selection, localisation and the
+    report on an 8 s synthetic walk, with a random model (its answer is not judged)."""
+    case = synthetic_case
+    out, query = case["out"], case["query"]
+    answer = locate(
+        case["video"], case["photo"], out, at_frame=query.query_frame, model=_random_model()
+    )
+    assert answer.query_frame == query.query_frame and answer.query_time == pytest.approx(
+        query.query_frame / 5
+    )
+    assert list(answer.timings) == [
+        "decode",
+        "models",
+        "poses",
+        "scale",
+        "retrieval",
+        "localisation",
+        "report",
+    ]
+    # self-calibration found the synthetic camera's focal length
+    from egoloc.geometry.clip_poses import ClipPoses
+
+    poses = ClipPoses.load(out / "work" / "sfm")
+    assert poses.posed.mean() > 0.9
+    assert poses.camera.params[0] == pytest.approx(case["truth"].camera.params[0], rel=0.05)
+    for name in (
+        "index.html",
+        "map.png",
+        "scores.png",
+        "query.jpg",
+        "query_frame.jpg",
+        "scene.ply",
+    ):
+        assert (out / name).stat().st_size > 500, name
+    import json
+
+    saved = json.loads((out / "answer.json").read_text())
+    assert saved["found"] == answer.found and saved["units"] == "reconstruction"
+    assert saved["model"]["trained_on"] == "nothing (random weights)"
+    if not answer.found:
+        assert answer.exit_code == 4 and answer.reason
+
+
+@pytest.mark.slow
+def test_an_object_never_seen_is_not_found(synthetic_case):
+    """A model that scores every proposal near 0: no sighting, exit code 4, a failed report."""
+    case = synthetic_case
+    out, query = case["out"], case["query"]
+    blind = _random_model(bias=-30.0)
+    answer = locate(case["video"], case["photo"], out, at_frame=query.query_frame, model=blind)
+    assert not answer.found and answer.exit_code == 4 and answer.vector is None
+    assert answer.reason.startswith("the object was not found in the video")
+    assert "best score 0.00" in answer.reason
+    assert answer.lines()[0].startswith("Not found: the object was not found")
+    assert 'class="headline failed"' in (out / "index.html").read_text()
+
+
+@pytest.mark.slow
+def test_the_shipped_model_finds_the_object_of_a_synthetic_video(synthetic_case, capsys):
+    """With the shipped synthetic model the answer is compared with the truth up to the
+    reconstruction's scale: within 10 degrees, and within 30 % of the distance once scaled."""
+    from egoloc.data.synthetic.truth import centre_errors
+    from egoloc.geometry.clip_poses import ClipPoses
+    from egoloc.models.module import DEFAULT_CHECKPOINT
+    from egoloc.report import MARKER_COLORS, read_ply
+
+    if not DEFAULT_CHECKPOINT.is_file():
+        pytest.skip(f"the shipped synthetic model {DEFAULT_CHECKPOINT} is not in this checkout")
+    case = synthetic_case
+    out, query = case["out"], case["query"]
+    answer = locate(case["video"], case["photo"], out, at_frame=query.query_frame)
+    assert answer.found, answer.reason
+    track = [b.frame_number for b in query.response_track]
+    assert min(track) - 2 <= answer.last_seen_frame <= max(track) + 2
+    v, t = answer.vector, case["vector"]
+    angle = math.degrees(math.acos(float(v @ t) / (np.linalg.norm(v) * np.linalg.norm(t))))
+    assert angle < 10.0, (v, t)
+    truth = case["truth"]
+    poses = ClipPoses.load(out / "work" / "sfm")
+    _, sim3 = centre_errors(poses.T_world_cam, truth.T_world_cam, truth.room_size)
+    assert np.linalg.norm(sim3.scale * v - t) < 0.3 * np.linalg.norm(t), (sim3.scale * v, t)
+    assert answer.units == "reconstruction" and " units " in answer.direction
+    assert 0.0 < answer.confidence <= 1.0 and answer.frames_used
+    # honest about the model
+    assert answer.model.synthetic_only
+    html = (out / "index.html").read_text()
+    assert "trained only on egoloc's synthetic world" in html and answer.direction in html
+    # the PLY marks the object where the answer puts it
+    cloud, rgb = read_ply(out / "scene.ply")
+    red = np.all(rgb == MARKER_COLORS["object"], axis=1)
+    np.testing.assert_allclose(cloud[red].mean(0), answer.world, atol=0.05 * answer.distance)
+    # the command on the same folder reuses the frames, poses and scores
+    code = main(["locate", "--video", str(case["video"]), "--query", str(case["photo"]),
+                 "--at-frame", str(query.query_frame), "--out", str(out)])  # fmt: skip
+    printed = capsys.readouterr().out
+    assert code == 0 and printed.startswith("Last seen at") and "Time per step" in printed
+    assert "Warning: The retrieval model" in printed
