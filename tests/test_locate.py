@@ -311,6 +311,11 @@ def test_report_of_a_found_object(tmp_path):
     info = ModelInfo(tmp_path / "m.pt", "synthetic-0-easy", True)
     answer = assemble_answer(clip, poses, response, location, 11, 11, None, info, [], tmp_path)
     assert answer.found and answer.frames_used == tuple(range(5, 11))
+    lines = answer.lines()
+    assert lines[0] == answer.headline() and lines[0].startswith("Last seen at 0:02.0 (frame 10")
+    assert any(line.startswith("Vector from the query camera") for line in lines)
+    assert any(line.startswith("Confidence: 0.") and "(6 views)" in line for line in lines)
+    assert any(line.startswith("Warning: The retrieval model") for line in lines)
     assert answer.direction.startswith(f"{np.linalg.norm(target - [1.1, 0, 0]):.2f} units ahead")
     page = write_report(
         answer, clip, poses, response, location, _textured(40, 30), tmp_path, config
