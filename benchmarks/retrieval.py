@@ -6,12 +6,12 @@ trained and selected on), with the shipped retrieval model (or ``--checkpoint``)
 - ``selected_precision``: per selection strategy, the fraction of selected response frames whose
   box holds the query's object (IoU >= 0.5 with the object's true box in that frame), over every
   query; also how many frames and queries each strategy selected;
-- speed, measured in one run on one machine over the frames of one clip with four queries:
-  ``floor_s_per_frame`` (the bare detector forward on frames already in memory, the floor),
-  ``one_query_s_per_frame`` (:func:`score_clip` with the query of the largest query frame, so
-  both runs search the same frames) and ``four_queries_s_per_frame`` (the four queries in one
-  pass); each the best wall-clock time of ``--repeats`` interleaved runs, with the CPU time of
-  the process beside it (``cpu_s_per_frame``: steadier on a shared machine).
+- speed, measured in one run on one machine over the first ``--speed-frames`` frames of one
+  clip: ``floor_s_per_frame`` (the bare detector forward on frames already in memory, the
+  floor), ``one_query_s_per_frame`` (:func:`score_clip` with one query: frame reading, crop,
+  detector, head, top-1) and ``four_queries_s_per_frame`` (four queries of that clip in one
+  pass); each the best wall-clock time of ``--repeats`` interleaved rounds, with the CPU time of
+  the process beside it (``cpu_s_per_frame``).
 
 Usage::
 
@@ -70,7 +70,8 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     p.add_argument("--batch-size", type=int, default=4)
     p.add_argument("--num-workers", type=int, default=0, help="frame-reading processes")
-    p.add_argument("--repeats", type=int, default=2, help="speed runs; the best is kept")
+    p.add_argument("--repeats", type=int, default=6, help="speed rounds; the best is kept")
+    p.add_argument("--speed-frames", type=int, default=32, help="frames searched per speed run")
     return p.parse_args(argv)
 
 
@@ -128,8 +129,15 @@ def speed_figures(
     model: RetrievalModel,
     scoring: ScoringConfig,
     repeats: int,
+    window: int,
 ) -> dict[str, Any]:
-    """Per-frame cost of the bare detector, of one query and of four queries of one clip."""
+    """Per-frame cost of the bare detector, of one query and of four queries of one clip.
+
+    The four queries are real queries of one clip (their visual crops), all asked at frame
+    ``window`` so that every run searches the same frames ``[0, window)``; the runs are short
+    and interleaved in a rotating order, and the best of ``repeats`` is kept, so that a busy
+    spell of a shared machine does not land on one of them only.
+    """
     by_clip: dict[str, list[VQ2DQuery]] = {}
     for q in queries:
         by_clip.setdefault(q.key.clip_uid, []).append(q)
@@ -138,10 +146,8 @@ def speed_figures(
         raise SystemExit(
             f"no clip has 4 queries (most: {len(clip_queries)}); raise --queries-per-clip"
         )
-    four = sorted(clip_queries, key=lambda q: q.query_frame)[-4:]
-    one = four[-1:]  # the largest query frame: the same frames as the four together
-    last = four[-1].query_frame
-    frames = [f for f in manifest.frames.frame_numbers(clip) if f < last]
+    frames = [f for f in manifest.frames.frame_numbers(clip) if f < window]
+    four = [dataclasses.replace(q, query_frame=window) for q in clip_queries[:4]]
     device = next(model.parameters()).device
     images = [image_to_tensor(manifest.frames.read(clip, f)).to(device) for f in frames]
     batches = [
@@ -152,16 +158,16 @@ def speed_figures(
         for b in batches:
             model.detector(b)
 
-    runs = {
-        "floor": floor,
-        "one": lambda: score_clip(model, manifest.frames, clip, one, scoring),
-        "four": lambda: score_clip(model, manifest.frames, clip, four, scoring),
-    }
+    runs = [
+        ("floor", floor),
+        ("one", lambda: score_clip(model, manifest.frames, clip, four[:1], scoring)),
+        ("four", lambda: score_clip(model, manifest.frames, clip, four, scoring)),
+    ]
     model.detector(batches[0])  # warm-up
-    wall = {name: float("inf") for name in runs}
+    wall = {name: float("inf") for name, _ in runs}
     cpu = dict(wall)
-    for _ in range(repeats):  # interleaved, so a busy spell of a shared machine hits all three
-        for name, fn in runs.items():
+    for r in tqdm(range(repeats), desc="speed", unit="round"):
+        for name, fn in runs[r % 3 :] + runs[: r % 3]:
             w, c = _timed(fn, device)
             wall[name], cpu[name] = min(wall[name], w), min(cpu[name], c)
     n = len(frames)
@@ -171,9 +177,10 @@ def speed_figures(
         "four_queries_s_per_frame": wall["four"] / n,
         "one_query_over_floor": wall["one"] / wall["floor"],
         "four_queries_over_one": wall["four"] / wall["one"],
-        "cpu_s_per_frame": {name: cpu[name] / n for name in runs},
+        "cpu_s_per_frame": {name: cpu[name] / n for name in wall},
         "speed_clip": clip,
         "speed_frames": n,
+        "speed_repeats": repeats,
     }
 
 
@@ -205,7 +212,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             batch_size=args.batch_size, num_workers=args.num_workers, progress=False
         )
         figures = selection_figures(manifest, queries, model, scoring)
-        figures |= speed_figures(manifest, queries, model, scoring, args.repeats)
+        figures |= speed_figures(manifest, queries, model, scoring, args.repeats, args.speed_frames)
     out = {
         "benchmark": "retrieval",
         "seed": args.seed,
