@@ -44,6 +44,7 @@ model:
     fpn_channels: 256
     returned_layers: [1, 2, 3, 4]
     anchor_sizes: [32, 64, 128, 256, 512]
+    anchor_scales: [1.0]
     aspect_ratios: [0.5, 1.0, 2.0]
     pre_nms_top_n: 1000
     nms_threshold: 0.7

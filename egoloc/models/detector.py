@@ -94,6 +94,8 @@ class DetectorConfig:
             removes its weights (most of a ResNet-18's parameters).
         anchor_sizes: one anchor size (pixels of the resized image) per FPN level, i.e.
             ``len(returned_layers) + 1`` values (the extra level is the max-pooled top).
+        anchor_scales: multipliers of each level's size (torchvision: one, ``(1.0,)``); more
+            scales cover sizes between the levels.
         aspect_ratios: anchor aspect ratios, the same at every level.
         pre_nms_top_n: proposals kept per level before NMS.
         nms_threshold: RPN NMS IoU threshold.
@@ -109,6 +111,7 @@ class DetectorConfig:
     fpn_channels: int = 256
     returned_layers: tuple[int, ...] = (1, 2, 3, 4)
     anchor_sizes: tuple[int, ...] = (32, 64, 128, 256, 512)
+    anchor_scales: tuple[float, ...] = (1.0,)
     aspect_ratios: tuple[float, ...] = (0.5, 1.0, 2.0)
     pre_nms_top_n: int = 1000
     nms_threshold: float = 0.7
@@ -117,6 +120,7 @@ class DetectorConfig:
     def __post_init__(self) -> None:
         self.returned_layers = tuple(int(v) for v in self.returned_layers)
         self.anchor_sizes = tuple(int(v) for v in self.anchor_sizes)
+        self.anchor_scales = tuple(float(v) for v in self.anchor_scales)
         self.aspect_ratios = tuple(float(v) for v in self.aspect_ratios)
         src = "detector config"
         if self.backbone not in RESNETS and not self.backbone.startswith("timm:"):
@@ -229,7 +233,7 @@ def build_backbone(
 def build_rpn(config: DetectorConfig) -> RegionProposalNetwork:
     """torchvision's RPN with the config's anchors; K proposals after NMS in both modes."""
     anchors = AnchorGenerator(
-        sizes=tuple((s,) for s in config.anchor_sizes),
+        sizes=tuple(tuple(s * m for m in config.anchor_scales) for s in config.anchor_sizes),
         aspect_ratios=(config.aspect_ratios,) * len(config.anchor_sizes),
     )
     head = RPNHead(config.fpn_channels, anchors.num_anchors_per_location()[0])

@@ -46,9 +46,9 @@ from egoloc.data.manifest import Manifest
 from egoloc.data.vq2d import CropAugment, augment_crop, image_to_tensor
 from egoloc.errors import InputError
 from egoloc.models.detector import (
+    CHECKPOINT_FORMAT,
     DetectorConfig,
     ProposalNet,
-    load_detector_weights,
     read_checkpoint,
     save_detector_checkpoint,
 )
@@ -224,6 +224,22 @@ def proposal_recall(
     return hit / max(total, 1)
 
 
+def _load_compatible(net: ProposalNet, path: Path) -> None:
+    """Start from a detector checkpoint, keeping the tensors whose shapes match (a checkpoint
+    with other anchors still gives its backbone and FPN; the RPN's output layers restart)."""
+    data, _ = read_checkpoint(path)
+    if data.get("format") != CHECKPOINT_FORMAT:
+        raise InputError(path, "format", f'a detector checkpoint ("{CHECKPOINT_FORMAT}")')
+    own = net.state_dict()
+    state = {
+        k: v.float() for k, v in data["state_dict"].items() if k in own and v.shape == own[k].shape
+    }
+    skipped = sorted(set(own) - set(state) - {k for k in own if k.endswith("num_batches_tracked")})
+    net.load_state_dict(state, strict=False)
+    if skipped:
+        log.info("initialised from %s except %s", path, ", ".join(skipped))
+
+
 def train_detector(
     config: DetectorConfig,
     train: list[FrameTargets],
@@ -241,7 +257,7 @@ def train_detector(
     rng = np.random.default_rng(cfg.seed)
     net = ProposalNet(config, norm_layer=nn.BatchNorm2d)
     if init is not None:
-        load_detector_weights(net, str(init))
+        _load_compatible(net, Path(init))
     net.rpn.proposal_matcher = Matcher(cfg.fg_iou, cfg.bg_iou, allow_low_quality_matches=True)
     net.train()
     crop = crop or CropConfig()

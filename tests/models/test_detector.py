@@ -148,3 +148,12 @@ def test_bad_config_is_refused():
         tiny_config(returned_layers=(3, 4), anchor_sizes=(16, 32, 64))
     with pytest.raises(InputError, match="backbone"):
         tiny_config(backbone="vgg16")
+
+
+def test_anchor_scales_multiply_anchors_per_location():
+    cfg = tiny_config(anchor_scales=(1.0, 1.5), aspect_ratios=(0.5, 1.0, 2.0))
+    net = ProposalNet(cfg)
+    assert net.rpn.anchor_generator.num_anchors_per_location() == [6] * 4
+    assert net.rpn.anchor_generator.sizes[0] == (16.0, 24.0)
+    out = FrozenDetector(cfg)([torch.rand(3, 96, 128)])
+    assert out.boxes[0].shape[1] == 4

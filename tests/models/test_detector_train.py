@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from egoloc.errors import InputError
-from egoloc.models.detector import FrozenDetector, save_detector_checkpoint
+from egoloc.models.detector import FrozenDetector, ProposalNet, save_detector_checkpoint
 from egoloc.models.detector_train import (
     DetectorTraining,
     FrameTargets,
@@ -104,3 +104,18 @@ def test_load_frames_of_a_synthetic_world(tmp_path):
         b for b, vis in truth.boxes(0).values() if vis >= 0.5 and min(b[2] - b[0], b[3] - b[1]) >= 2
     ]
     assert len(frames[0].boxes) == len(expected)
+
+
+def test_init_from_a_checkpoint_with_other_anchors(tmp_path, tiny_configs):
+    config = tiny_configs[0]
+    old = ProposalNet(config, norm_layer=torch.nn.BatchNorm2d)
+    path = save_detector_checkpoint(tmp_path / "old.pt", old)
+    wider = type(config)(**{**config.__dict__, "anchor_scales": (1.0, 1.5)})
+    frames = [grey_boxes([[10, 10, 30, 30]])]
+    cfg = DetectorTraining(
+        steps=1, batch_size=1, crop=64, lr=0.0, warmup_steps=1, appearance_weight=0
+    )
+    net, _ = train_detector(wider, frames, cfg, init=path)
+    key = "backbone.body.layer1.0.conv1.weight"
+    torch.testing.assert_close(net.state_dict()[key], old.state_dict()[key].half().float())
+    assert net.rpn.head.cls_logits.weight.shape[0] == 2 * old.rpn.head.cls_logits.weight.shape[0]
