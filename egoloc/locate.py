@@ -124,6 +124,13 @@ class LocateError(InputError):
         self.problem, self.advice, self.exit_code = problem, advice, exit_code
         self.args = (f"{problem} What to try: {advice}",)
 
+    @classmethod
+    def explaining(cls, error: InputError, *, problem: str, advice: str) -> LocateError:
+        """``error`` (its source, field, expected and got) told in plain words."""
+        return cls(
+            error.source, error.field, error.expected, error.got, problem=problem, advice=advice
+        )
+
 
 FOUND_SCORE = 0.5
 """A peak whose smoothed score is below this is not a sighting: the head's own decision
@@ -596,11 +603,8 @@ def load_model(config: LocateConfig) -> tuple[RetrievalModel, ModelInfo]:
     try:
         return load_retrieval_model(path, device=config.device), model_info(path)
     except InputError as e:
-        raise LocateError(
-            e.source,
-            e.field,
-            e.expected,
-            e.got,
+        raise LocateError.explaining(
+            e,
             problem=f"The retrieval model {path} cannot be loaded ({e}).",
             advice="Pass a trained checkpoint with --model (docs/locate.md: getting a model).",
         ) from None
@@ -650,9 +654,7 @@ def _decode(video: Path, out_dir: Path, config: LocateConfig) -> DecodedVideo:
         else:
             problem = f"{video.name} is not a video I can read ({e.expected})."
             advice = "Give a video file (mp4, mov, mkv, avi, webm); re-export it if it is damaged."
-        raise LocateError(
-            e.source, e.field, e.expected, e.got, problem=problem, advice=advice
-        ) from None
+        raise LocateError.explaining(e, problem=problem, advice=advice) from None
     if clip.num_frames < config.min_frames:
         need = config.min_frames / config.fps
         raise LocateError(
@@ -691,11 +693,8 @@ def _requested_frame(clip: DecodedVideo, at_seconds: float | None, at_frame: int
         return clip.num_frames - 1 if at_seconds is None else clip.frame_at(at_seconds)
     except InputError as e:
         end = f"{format_time(clip.times[-1])} (frame {clip.num_frames - 1})"
-        raise LocateError(
-            e.source,
-            e.field,
-            e.expected,
-            e.got,
+        raise LocateError.explaining(
+            e,
             problem=f"The query {'frame' if at_frame is not None else 'time'} {e.got} is not "
             f"in the video, which runs from 0:00.0 (frame 0) to {end}.",
             advice="Give a time within the video with --at, or leave it out to use the end.",
@@ -712,11 +711,8 @@ def load_intrinsics(path: str | os.PathLike[str], width: int, height: int) -> Ca
     try:
         camera = Camera.from_dict(read_json(path), str(path))
     except InputError as e:
-        raise LocateError(
-            e.source,
-            e.field,
-            e.expected,
-            e.got,
+        raise LocateError.explaining(
+            e,
             problem=f"The intrinsics file {path} is not a camera I can read ({e}).",
             advice='Write it as {"model": "OPENCV", "width": W, "height": H, "params": [...]} '
             "(COLMAP's models), or leave --intrinsics out to self-calibrate.",
@@ -789,11 +785,8 @@ def load_depth_network(config: LocateConfig) -> Any | None:
     try:
         return load_depth_model(config.depth_model, device=config.device)
     except InputError as e:
-        raise LocateError(
-            e.source,
-            e.field,
-            e.expected,
-            e.got,
+        raise LocateError.explaining(
+            e,
             problem=f"The depth network {config.depth_model} cannot be loaded ({e}).",
             advice="Give a Depth Anything V2 metric checkpoint with --depth-model, or leave it "
             "out for an answer in reconstruction units.",
