@@ -90,38 +90,38 @@ class DepthArch:
     url: str
 
 
+def _hypersim(
+    size: str,
+    layers: tuple[int, int, int, int],
+    features: int,
+    out_channels: tuple[int, int, int, int],
+) -> DepthArch:
+    """The indoor (Hypersim, 20 m) metric model of one encoder ``size`` (``"Small"``, ...)."""
+    checkpoint = f"depth_anything_v2_metric_hypersim_vit{size[0].lower()}.pth"
+    return DepthArch(
+        f"vit_{size.lower()}_patch14_dinov2",
+        layers,
+        features,
+        out_channels,
+        20.0,
+        checkpoint,
+        f"{_HF}/Depth-Anything-V2-Metric-Hypersim-{size}/resolve/main/{checkpoint}",
+    )
+
+
 ARCHS: dict[str, DepthArch] = {
-    "dpt_small": DepthArch(
-        "vit_small_patch14_dinov2",
-        (2, 5, 8, 11),
-        64,
-        (48, 96, 192, 384),
-        20.0,
-        "depth_anything_v2_metric_hypersim_vits.pth",
-        f"{_HF}/Depth-Anything-V2-Metric-Hypersim-Small/resolve/main/"
-        "depth_anything_v2_metric_hypersim_vits.pth",
-    ),
-    "dpt_base": DepthArch(
-        "vit_base_patch14_dinov2",
-        (2, 5, 8, 11),
-        128,
-        (96, 192, 384, 768),
-        20.0,
-        "depth_anything_v2_metric_hypersim_vitb.pth",
-        f"{_HF}/Depth-Anything-V2-Metric-Hypersim-Base/resolve/main/"
-        "depth_anything_v2_metric_hypersim_vitb.pth",
-    ),
-    "dpt_large": DepthArch(
-        "vit_large_patch14_dinov2",
-        (4, 11, 17, 23),
-        256,
-        (256, 512, 1024, 1024),
-        20.0,
-        "depth_anything_v2_metric_hypersim_vitl.pth",
-        f"{_HF}/Depth-Anything-V2-Metric-Hypersim-Large/resolve/main/"
-        "depth_anything_v2_metric_hypersim_vitl.pth",
-    ),
+    "dpt_small": _hypersim("Small", (2, 5, 8, 11), 64, (48, 96, 192, 384)),
+    "dpt_base": _hypersim("Base", (2, 5, 8, 11), 128, (96, 192, 384, 768)),
+    "dpt_large": _hypersim("Large", (4, 11, 17, 23), 256, (256, 512, 1024, 1024)),
 }
+
+
+def _arch(arch: str) -> DepthArch:
+    """The architecture named ``arch``; :class:`InputError` for an unknown name."""
+    if arch not in ARCHS:
+        raise InputError("depth network", "arch", f"one of {sorted(ARCHS)}", arch)
+    return ARCHS[arch]
+
 
 # Checkpoint keys that exist in the public files but have no use at inference.
 _UNUSED_KEYS = ("pretrained.mask_token",)
@@ -228,10 +228,8 @@ class DepthNet(nn.Module):
 
     def __init__(self, arch: str = "dpt_small", max_depth: float | None = None) -> None:
         super().__init__()
-        if arch not in ARCHS:
-            raise InputError("depth network", "arch", f"one of {sorted(ARCHS)}", arch)
+        spec = _arch(arch)
         self.arch = arch
-        spec = ARCHS[arch]
         self.layers = spec.layers
         self.max_depth = float(spec.max_depth if max_depth is None else max_depth)
         self.pretrained = timm.create_model(
@@ -327,10 +325,8 @@ def network_input_size(height: int, width: int, input_size: int | None) -> tuple
 def default_weights_path(arch: str = "dpt_small") -> Path:
     """Where the checkpoint of ``arch`` is looked for: ``$EGOLOC_CACHE/depth/<file>``, with
     ``EGOLOC_CACHE`` defaulting to ``~/.cache/egoloc``."""
-    if arch not in ARCHS:
-        raise InputError("depth network", "arch", f"one of {sorted(ARCHS)}", arch)
     root = Path(os.environ.get("EGOLOC_CACHE", Path.home() / ".cache" / "egoloc"))
-    return root / "depth" / ARCHS[arch].checkpoint
+    return root / "depth" / _arch(arch).checkpoint
 
 
 def load_depth_model(
@@ -354,9 +350,7 @@ def load_depth_model(
             :func:`default_weights_path` and the download address), unreadable, or its keys or
             shapes do not match ``arch``.
     """
-    spec = ARCHS.get(arch)
-    if spec is None:
-        raise InputError("depth network", "arch", f"one of {sorted(ARCHS)}", arch)
+    spec = _arch(arch)
     if path is not None:
         path = Path(path).expanduser()
         if not path.is_file():
