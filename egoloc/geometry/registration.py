@@ -163,16 +163,15 @@ def estimate_registration(
     n = len(names)
     src = np.asarray(centres_reconstruction, dtype=np.float64).reshape(-1, 3)
     dst = np.asarray(centres_scan, dtype=np.float64).reshape(-1, 3)
-    none = np.zeros(n, dtype=bool)
-    if n < conf.reg_min_renderings:
+
+    def failed(why: str) -> Registration:
         return Registration(
-            model_id,
-            None,
-            None,
-            names,
-            np.full(n, np.nan),
-            none,
-            f"{n} renderings localised in model {model_id}, {conf.reg_min_renderings} needed",
+            model_id, None, None, names, np.full(n, np.nan), np.zeros(n, dtype=bool), why
+        )
+
+    if n < conf.reg_min_renderings:
+        return failed(
+            f"{n} renderings localised in model {model_id}, {conf.reg_min_renderings} needed"
         )
     try:
         sim3, inliers, errors = estimate_sim3_ransac(
@@ -183,15 +182,7 @@ def estimate_registration(
             seed=conf.seed,
         )
     except ValueError as e:
-        return Registration(
-            model_id,
-            None,
-            None,
-            names,
-            np.full(n, np.nan),
-            none,
-            f"no Sim3 from the {n} renderings localised in model {model_id}: {e}",
-        )
+        return failed(f"no Sim3 from the {n} renderings localised in model {model_id}: {e}")
     residual = float(np.sqrt(np.mean(errors[inliers] ** 2)))
     return Registration(model_id, sim3, residual, names, errors, inliers)
 
