@@ -35,7 +35,7 @@ import pycolmap
 from numpy.typing import ArrayLike
 
 from egoloc.errors import InputError
-from egoloc.geometry.pose import as_array
+from egoloc.geometry.pose import as_array, require_fields
 
 MODELS: dict[str, tuple[str, ...]] = {
     "SIMPLE_PINHOLE": ("f", "cx", "cy"),
@@ -154,11 +154,7 @@ class Camera:
         Raises:
             InputError: when a field is missing or invalid.
         """
-        if not isinstance(data, Mapping):
-            raise InputError(source, None, "a camera object {model, width, height, params}", data)
-        for key in ("model", "width", "height", "params"):
-            if key not in data:
-                raise InputError(source, key, "a field of a camera {model, width, height, params}")
+        data = require_fields(data, ("model", "width", "height", "params"), source, "camera")
         try:
             return cls(data["model"], data["width"], data["height"], data["params"])
         except (ValueError, TypeError) as e:

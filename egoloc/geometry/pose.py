@@ -64,6 +64,31 @@ def as_array(x: ArrayLike, trailing: tuple[int, ...], name: str) -> np.ndarray:
     return arr
 
 
+def require_fields(
+    data: object, fields: tuple[str, ...], source: str, what: str
+) -> Mapping[str, Any]:
+    """``data`` as a mapping that holds every one of ``fields``.
+
+    Shared check of the geometry types' ``from_dict``.
+
+    Args:
+        data: the parsed JSON value.
+        fields: the keys it must have.
+        source: the file it came from, for error messages.
+        what: the type's name in messages (``"camera"`` gives "a camera object {...}").
+
+    Raises:
+        InputError: when ``data`` is not a mapping or lacks a field.
+    """
+    form = "{" + ", ".join(fields) + "}"
+    if not isinstance(data, Mapping):
+        raise InputError(source, None, f"a {what} object {form}", data)
+    for key in fields:
+        if key not in data:
+            raise InputError(source, key, f"a field of a {what} {form}")
+    return data
+
+
 def _check_rotation(R: np.ndarray, name: str) -> None:
     """Raise ``ValueError`` unless every ``R: (..., 3, 3)`` is a proper rotation."""
     err = np.abs(np.swapaxes(R, -1, -2) @ R - np.eye(3)).max(initial=0.0)
@@ -399,11 +424,7 @@ class Sim3:
         Raises:
             InputError: when a field is missing or malformed.
         """
-        if not isinstance(data, Mapping):
-            raise InputError(source, None, "a Sim3 object {scale, R, t}", data)
-        for key in ("scale", "R", "t"):
-            if key not in data:
-                raise InputError(source, key, "a field of a Sim3 {scale, R, t}")
+        data = require_fields(data, ("scale", "R", "t"), source, "Sim3")
         try:
             return cls(data["scale"], np.asarray(data["R"], float), np.asarray(data["t"], float))
         except (ValueError, TypeError) as e:

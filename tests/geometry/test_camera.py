@@ -179,8 +179,13 @@ def test_dict_round_trip_through_json() -> None:
 
 
 def test_from_dict_bad_input_names_source_and_field() -> None:
-    with pytest.raises(InputError, match=r"cams\.json: params"):
+    form = r"\{model, width, height, params\}"
+    with pytest.raises(
+        InputError, match=rf"cams\.json: params: expected a field of a camera {form}"
+    ):
         Camera.from_dict({"model": "PINHOLE", "width": 2, "height": 2}, source="cams.json")
+    with pytest.raises(InputError, match=rf"cams\.json: expected a camera object {form}, got"):
+        Camera.from_dict([1, 2], source="cams.json")
     with pytest.raises(InputError, match="cams.json.*4 params"):
         Camera.from_dict(
             {"model": "PINHOLE", "width": 2, "height": 2, "params": [1, 2]}, source="cams.json"

@@ -162,8 +162,10 @@ def test_sim3_apply_pose_consistent_with_points() -> None:
 def test_sim3_dict_round_trip_and_validation() -> None:
     sim = random_sim3(np.random.default_rng(6))
     assert Sim3.from_dict(json.loads(json.dumps(sim.to_dict()))) == sim
-    with pytest.raises(InputError, match="reg.json: t"):
+    with pytest.raises(InputError, match=r"reg\.json: t: expected a field of a Sim3 \{scale, R"):
         Sim3.from_dict({"scale": 1.0, "R": np.eye(3).tolist()}, source="reg.json")
+    with pytest.raises(InputError, match=r"reg\.json: expected a Sim3 object \{scale, R, t\}"):
+        Sim3.from_dict("1 0 0", source="reg.json")
     with pytest.raises(InputError, match="reg.json"):
         Sim3.from_dict({"scale": -1.0, "R": np.eye(3).tolist(), "t": [0, 0, 0]}, "reg.json")
     with pytest.raises(ValueError, match="rotation"):
