@@ -47,7 +47,7 @@ import shutil
 import sqlite3
 import time
 import uuid
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -696,22 +696,34 @@ def extract_features(
         )
 
 
-def _matching_options(
-    conf: SfMConfig, guided: bool = False
-) -> tuple[pycolmap.FeatureMatchingOptions, pycolmap.TwoViewGeometryOptions]:
+def _match(
+    matcher: Callable[..., None],
+    db_path: Path,
+    pairing: pycolmap.SequentialPairingOptions | pycolmap.ImportedPairingOptions,
+    conf: SfMConfig,
+    guided: bool,
+) -> None:
+    """Run a pycolmap matcher (``match_sequential``, ``match_image_pairs``) on the CPU with
+    its ``pairing`` options and the matching and verification options of ``conf``."""
     matching = pycolmap.FeatureMatchingOptions()
     matching.num_threads = _num_threads(conf)
     matching.guided_matching = guided
     verification = pycolmap.TwoViewGeometryOptions()
     verification.min_num_inliers = conf.two_view_min_inliers
     verification.ransac.random_seed = conf.seed
-    return matching, verification
+    with colmap_quiet():
+        matcher(
+            db_path,
+            matching_options=matching,
+            pairing_options=pairing,
+            verification_options=verification,
+            device=pycolmap.Device.cpu,
+        )
 
 
 def match_sequential(db_path: Path, conf: SfMConfig) -> None:
     """Match each image to its ``conf.overlap`` successors in name order (plus quadratic
     steps); loop detection with ``conf.vocab_tree_path`` when given."""
-    matching, verification = _matching_options(conf, conf.guided_matching)
     pairing = pycolmap.SequentialPairingOptions()
     pairing.overlap = conf.overlap
     pairing.quadratic_overlap = conf.quadratic_overlap
@@ -724,14 +736,7 @@ def match_sequential(db_path: Path, conf: SfMConfig) -> None:
         pairing.loop_detection = True
         pairing.loop_detection_period = conf.loop_detection_period
         pairing.vocab_tree_path = str(conf.vocab_tree_path)
-    with colmap_quiet():
-        pycolmap.match_sequential(
-            db_path,
-            matching_options=matching,
-            pairing_options=pairing,
-            verification_options=verification,
-            device=pycolmap.Device.cpu,
-        )
+    _match(pycolmap.match_sequential, db_path, pairing, conf, conf.guided_matching)
 
 
 def match_pairs(
@@ -754,19 +759,11 @@ def match_pairs(
                     db.delete_matches(ids[a], ids[b])
                 if db.exists_two_view_geometry(ids[a], ids[b]):
                     db.delete_two_view_geometry(ids[a], ids[b])
-    matching, verification = _matching_options(conf, guided)
     pairing = pycolmap.ImportedPairingOptions()
     with atomic_path(db_path.parent / "pairs.txt") as tmp:
         tmp.write_text("".join(f"{a} {b}\n" for a, b in pairs))
         pairing.match_list_path = str(tmp)
-        with colmap_quiet():
-            pycolmap.match_image_pairs(
-                db_path,
-                matching_options=matching,
-                pairing_options=pairing,
-                verification_options=verification,
-                device=pycolmap.Device.cpu,
-            )
+        _match(pycolmap.match_image_pairs, db_path, pairing, conf, guided)
 
 
 def _mapping_options_incremental(
