@@ -36,13 +36,12 @@ import numpy as np
 
 from egoloc.cli import setup_logging
 from egoloc.data.ego4d import load_intrinsics
-from egoloc.data.manifest import Manifest
 from egoloc.data.synthetic.cli import add_world_arguments, world_settings
 from egoloc.data.synthetic.export import WorldSettings, generate_world
 from egoloc.data.synthetic.truth import ClipTruth, load_clip_truth, load_world
-from egoloc.geometry.camera import Camera
 from egoloc.geometry.clip_poses import ClipPoses, ReferenceRenderings, SfMConfig, pose_clip
 from egoloc.geometry.pose import rotation_angle_deg
+from egoloc.pipeline import clip_frames
 from egoloc.utils.io import write_json
 
 log = logging.getLogger("egoloc.benchmarks.poses")
@@ -109,12 +108,6 @@ def figures(
     }
 
 
-def clip_camera(manifest: Manifest, scan_uid: str, width: int, height: int) -> Camera:
-    """The dataset's intrinsics of a scan at a resolution."""
-    f = load_intrinsics(manifest.intrinsics)[scan_uid][(width, height)]
-    return Camera.radial_fisheye(f.f, f.cx, f.cy, f.k1, f.k2, width, height)
-
-
 def run(args: argparse.Namespace, work: Path) -> dict[str, Any]:
     settings = world_settings(args)
     width, height = settings.width, settings.height
@@ -130,11 +123,9 @@ def run(args: argparse.Namespace, work: Path) -> dict[str, Any]:
     timings: dict[str, float] = {}
     for clip_uid in sorted(load_world(manifest)["clips"]):
         truth = load_clip_truth(manifest, clip_uid)
-        frames = [
-            (f, manifest.frames.path(clip_uid, f)) for f in manifest.frames.frame_numbers(clip_uid)
-        ]
+        frames = clip_frames(manifest.frames, clip_uid)
         r = manifest.renderings[truth.scan_uid]
-        given = clip_camera(manifest, truth.scan_uid, width, height)
+        given = load_intrinsics(manifest.intrinsics)[truth.scan_uid][(width, height)].camera
         # the synthetic scans are rendered with the clip camera of the intrinsics file
         renderings = ReferenceRenderings.load(r.list_path, r.images_dir, given)
         camera = None if args.self_calibrate else given

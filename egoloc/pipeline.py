@@ -120,10 +120,7 @@ class Dataset:
         intrinsics: dict[str, dict[tuple[int, int], Camera]] = {}
         if manifest.intrinsics is not None:
             for scan, by_size in load_intrinsics(manifest.intrinsics).items():
-                intrinsics[scan] = {
-                    size: Camera.radial_fisheye(i.f, i.cx, i.cy, i.k1, i.k2, i.width, i.height)
-                    for size, i in by_size.items()
-                }
+                intrinsics[scan] = {size: i.camera for size, i in by_size.items()}
         renderings = {
             scan: ReferenceRenderings.load(
                 r.list_path,

@@ -41,6 +41,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from egoloc.errors import InputError
+from egoloc.geometry.camera import Camera
 from egoloc.geometry.pose import annotation_to_scan
 from egoloc.utils.io import atomic_write, read_json, write_json
 
@@ -1044,6 +1045,13 @@ class FisheyeIntrinsics:
     def colmap_params(self) -> np.ndarray:
         """``[f, cx, cy, k1, k2]``, shape ``(5,)``, in COLMAP RADIAL_FISHEYE order."""
         return np.array([self.f, self.cx, self.cy, self.k1, self.k2], dtype=np.float64)
+
+    @property
+    def camera(self) -> Camera:
+        """The same camera as a :class:`~egoloc.geometry.camera.Camera`."""
+        return Camera.radial_fisheye(
+            self.f, self.cx, self.cy, self.k1, self.k2, self.width, self.height
+        )
 
     def to_ego4d(self) -> dict[str, float]:
         """The file's ``{f, cx, cy, k1, k2}`` (the resolution is the key around it)."""

@@ -32,6 +32,7 @@ from egoloc.data.ego4d import (
     write_vq3d,
 )
 from egoloc.errors import InputError
+from egoloc.geometry.camera import Camera
 
 VQ2D = "vq_val_vq3d.json"
 VQ3D = "vq3d_val.json"
@@ -430,6 +431,7 @@ def test_intrinsics(ego4d_dir: Path, tmp_path: Path) -> None:
         cam.colmap_params,
         [641.6797178849386, 720.0, 540.0, 0.07091705016669456, -0.005081857490635613],
     )
+    assert cam.camera == Camera("RADIAL_FISHEYE", 1440, 1080, cam.colmap_params)
     out = tmp_path / "intr.json"
     write_intrinsics(out, {s: list(r.values()) for s, r in intr.items()})
     assert load_intrinsics(out) == intr

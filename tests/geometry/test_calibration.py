@@ -17,6 +17,7 @@ from egoloc.geometry.calibration import (
 )
 from egoloc.geometry.clip_poses import pose_clip
 from egoloc.geometry.sfm import SfMConfig, SfMFailure
+from egoloc.pipeline import clip_frames
 
 
 def test_laplacian_variance_known_answer() -> None:
@@ -66,9 +67,7 @@ def fisheye_clip(tmp_path_factory):
     )
     manifest = generate_world(tmp_path_factory.mktemp("calib") / "world", 3, settings)
     (clip_uid,) = {p.name for p in manifest.frames.root.iterdir()}
-    frames = [
-        (f, manifest.frames.path(clip_uid, f)) for f in manifest.frames.frame_numbers(clip_uid)
-    ]
+    frames = clip_frames(manifest.frames, clip_uid)
     (scan,) = load_intrinsics(manifest.intrinsics).values()
     return frames, scan[(320, 240)]
 

@@ -15,10 +15,10 @@ from egoloc.data.ego4d import load_intrinsics
 from egoloc.data.synthetic.export import WorldSettings, generate_world
 from egoloc.data.synthetic.truth import load_clip_truth, load_world
 from egoloc.geometry import clip_poses
-from egoloc.geometry.camera import Camera
 from egoloc.geometry.clip_poses import ClipPoses, ReferenceRenderings, SfMConfig, pose_clip
 from egoloc.geometry.pose import Sim3, rotation_angle_deg
 from egoloc.geometry.sfm import database_readable, reconstruct
+from egoloc.pipeline import clip_frames
 
 pytestmark = pytest.mark.slow
 
@@ -41,11 +41,8 @@ def clip(tmp_path_factory):
     manifest = generate_world(tmp_path_factory.mktemp("sfm") / "world", 0, settings)
     (clip_uid,) = load_world(manifest)["clips"]
     truth = load_clip_truth(manifest, clip_uid)
-    frames = [
-        (f, manifest.frames.path(clip_uid, f)) for f in manifest.frames.frame_numbers(clip_uid)
-    ]
-    f = load_intrinsics(manifest.intrinsics)[truth.scan_uid][(320, 240)]
-    camera = Camera.radial_fisheye(f.f, f.cx, f.cy, f.k1, f.k2, 320, 240)
+    frames = clip_frames(manifest.frames, clip_uid)
+    camera = load_intrinsics(manifest.intrinsics)[truth.scan_uid][(320, 240)].camera
     r = manifest.renderings[truth.scan_uid]
     renderings = ReferenceRenderings.load(r.list_path, r.images_dir, camera)
     return frames, renderings, camera, truth
