@@ -38,7 +38,7 @@ from tqdm.auto import tqdm
 
 from egoloc.cli import setup_logging
 from egoloc.data.ego4d import VQ2DQuery, load_vq2d
-from egoloc.data.synthetic.cli import parse_size
+from egoloc.data.synthetic.cli import add_world_arguments, world_settings
 from egoloc.data.synthetic.export import WorldSettings, generate_world
 from egoloc.data.synthetic.truth import load_clip_truth, query_object
 from egoloc.data.vq2d import image_to_tensor
@@ -53,19 +53,20 @@ IOU = 0.5
 SEEN_SEEDS = (1000, 2000)
 
 
+WORLD = WorldSettings(
+    scenes=3, clips_per_scene=1, frames=150, queries_per_clip=6, renderings_per_scan=0
+)
+"""The default world: three rooms of one 150-frame clip, 6 queries a clip (at least 4 are needed
+for the speed run), no reference renderings (they play no part here)."""
+
+
 def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
-    d = WorldSettings()
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--seed", type=int, required=True, help="seed of the synthetic world")
     p.add_argument("--json", type=Path, required=True, help="where to write the figures")
     p.add_argument("--checkpoint", default=str(DEFAULT_CHECKPOINT), help="retrieval model")
     p.add_argument("--work", type=Path, help="folder for the world (default: a temporary one)")
-    p.add_argument("--scenes", type=int, default=3)
-    p.add_argument("--clips-per-scene", type=int, default=1)
-    p.add_argument("--frames", type=int, default=150, help="frames per clip")
-    p.add_argument("--queries-per-clip", type=int, default=6, help="at least 4 for the speed run")
-    p.add_argument("--difficulty", default=d.difficulty)
-    p.add_argument("--size", default=f"{d.width}x{d.height}", help="frame size WxH")
+    add_world_arguments(p, WORLD)
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     p.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     p.add_argument("--batch-size", type=int, default=4)
@@ -192,17 +193,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     start = time.perf_counter()
-    width, height = parse_size(args.size)
-    settings = WorldSettings(
-        scenes=args.scenes,
-        clips_per_scene=args.clips_per_scene,
-        frames=args.frames,
-        queries_per_clip=args.queries_per_clip,
-        difficulty=args.difficulty,
-        width=width,
-        height=height,
-        renderings_per_scan=0,
-    )
+    settings = world_settings(args)
     with tempfile.TemporaryDirectory(prefix="egoloc-retrieval-bench-") as tmp:
         work = args.work or Path(tmp)
         manifest = generate_world(work / f"world-seed{args.seed}", args.seed, settings)
