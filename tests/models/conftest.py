@@ -4,6 +4,7 @@ track is frames 2-5 and whose visual crop is in frame 9."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 import cv2
@@ -82,6 +83,13 @@ TINY_DETECTOR = dict(
     anchor_sizes=(16, 32, 64, 128),
 )
 TINY_HEAD = dict(in_channels=16, channels=16, hidden=32, embed_dim=16, groups=4)
+
+
+@pytest.fixture(scope="session")
+def tiny_detector_config() -> Callable[..., DetectorConfig]:
+    """``(**changes) -> DetectorConfig``: the tiny detector of :data:`TINY_DETECTOR` with some
+    fields changed."""
+    return lambda **changes: DetectorConfig(**{**TINY_DETECTOR, **changes})
 
 
 @pytest.fixture()

@@ -15,25 +15,10 @@ from egoloc.models.detector import (
 )
 
 
-def tiny_config(**kw) -> DetectorConfig:
-    base = dict(
-        backbone="resnet18",
-        weights=None,
-        num_proposals=20,
-        roi_size=5,
-        min_size=96,
-        max_size=160,
-        fpn_channels=32,
-        returned_layers=(1, 2, 3),
-        anchor_sizes=(16, 32, 64, 128),
-    )
-    return DetectorConfig(**{**base, **kw})
-
-
 @pytest.fixture(scope="module")
-def detector() -> FrozenDetector:
+def detector(tiny_detector_config) -> FrozenDetector:
     torch.manual_seed(0)
-    return FrozenDetector(tiny_config())
+    return FrozenDetector(tiny_detector_config())
 
 
 def test_proposals_and_features_shapes(detector):
@@ -46,7 +31,7 @@ def test_proposals_and_features_shapes(detector):
         k = boxes.shape[0]
         assert 0 < k <= 20
         assert boxes.shape == (k, 4) and boxes.dtype == torch.float32
-        assert obj.shape == (k,) and feats.shape == (k, 32, 5, 5)
+        assert obj.shape == (k,) and feats.shape == (k, 16, 5, 5)
         assert feats.dtype == torch.float32 and not feats.requires_grad
         # original-frame pixels (the second image was resized by 96/100 internally)
         h, w = image.shape[-2:]
@@ -64,12 +49,12 @@ def test_extra_boxes_match_the_proposal_features(detector):
     torch.testing.assert_close(again.extra_features[0], out.features[0][:3], atol=1e-4, rtol=1e-4)
 
 
-def test_internal_resize_is_undone():
+def test_internal_resize_is_undone(tiny_detector_config):
     """A 64 px frame upscaled inside the detector (min_size 128) gives the boxes and features of
     the same frame upscaled beforehand, divided by two: boxes come back in original pixels and
     extra boxes are taken to the resized frame."""
     torch.manual_seed(1)
-    det = FrozenDetector(tiny_config(min_size=128, max_size=1000))
+    det = FrozenDetector(tiny_detector_config(min_size=128, max_size=1000))
     image = torch.rand(3, 64, 64)
     big = torch.nn.functional.interpolate(image[None], scale_factor=2, mode="bilinear")[0]
     box = torch.tensor([[16.0, 8.0, 48.0, 40.0]])
@@ -83,7 +68,7 @@ def test_internal_resize_is_undone():
 def test_crop_features(detector):
     crops = torch.rand(4, 3, 48, 48)
     f = detector.crop_features(crops)
-    assert f.shape == (4, 32, 5, 5) and f.dtype == torch.float32
+    assert f.shape == (4, 16, 5, 5) and f.dtype == torch.float32
     # each crop alone gives the same feature (no batch coupling)
     torch.testing.assert_close(detector.crop_features(crops[2:3])[0], f[2], atol=1e-5, rtol=1e-5)
 
@@ -99,11 +84,11 @@ def test_bad_images_are_refused(detector):
         detector([torch.rand(96, 128, 3).permute(2, 0, 1)[:1]])
 
 
-def test_checkpoint_round_trip_fp16(tmp_path):
+def test_checkpoint_round_trip_fp16(tmp_path, tiny_detector_config):
     torch.manual_seed(2)
-    net = ProposalNet(tiny_config(), norm_layer=torch.nn.BatchNorm2d)
+    net = ProposalNet(tiny_detector_config(), norm_layer=torch.nn.BatchNorm2d)
     path = save_detector_checkpoint(tmp_path / "det.pt", net)
-    det = FrozenDetector(tiny_config(weights=str(path)))
+    det = FrozenDetector(tiny_detector_config(weights=str(path)))
     w = net.state_dict()["backbone.body.layer1.0.conv1.weight"]
     torch.testing.assert_close(
         det.net.state_dict()["backbone.body.layer1.0.conv1.weight"], w.half().float()
@@ -111,14 +96,14 @@ def test_checkpoint_round_trip_fp16(tmp_path):
     assert det.fingerprint != "random"
 
 
-def test_checkpoint_of_another_architecture_is_refused(tmp_path):
-    net = ProposalNet(tiny_config(), norm_layer=torch.nn.BatchNorm2d)
+def test_checkpoint_of_another_architecture_is_refused(tmp_path, tiny_detector_config):
+    net = ProposalNet(tiny_detector_config(), norm_layer=torch.nn.BatchNorm2d)
     path = save_detector_checkpoint(tmp_path / "det.pt", net)
     with pytest.raises(InputError, match="fpn_channels"):
-        FrozenDetector(tiny_config(weights=str(path), fpn_channels=16))
+        FrozenDetector(tiny_detector_config(weights=str(path), fpn_channels=32))
     torch.save({"backbone.body.conv1.weight": torch.zeros(1)}, tmp_path / "plain.pt")
     with pytest.raises(InputError, match="state_dict"):
-        FrozenDetector(tiny_config(weights=str(tmp_path / "plain.pt")))
+        FrozenDetector(tiny_detector_config(weights=str(tmp_path / "plain.pt")))
 
 
 def test_missing_coco_weights_name_the_file(tmp_path, monkeypatch):
@@ -129,29 +114,29 @@ def test_missing_coco_weights_name_the_file(tmp_path, monkeypatch):
     assert "https://download.pytorch.org" in str(e.value)
 
 
-def test_coco_layout_loads(tmp_path, monkeypatch):
+def test_coco_layout_loads(tmp_path, monkeypatch, tiny_detector_config):
     """A torchvision-layout state dict (with roi_heads keys) at the COCO path loads."""
     monkeypatch.setattr(torch.hub, "get_dir", lambda: str(tmp_path))
-    cfg = tiny_config()
+    cfg = tiny_detector_config()
     state = ProposalNet(cfg).state_dict()
     state["roi_heads.box_predictor.cls_score.weight"] = torch.zeros(91, 1024)
     (tmp_path / "checkpoints").mkdir()
     torch.save(state, tmp_path / "checkpoints" / COCO_CHECKPOINT)
-    det = FrozenDetector(tiny_config(weights="coco"))
+    det = FrozenDetector(tiny_detector_config(weights="coco"))
     assert det.fingerprint != "random"
 
 
-def test_bad_config_is_refused():
+def test_bad_config_is_refused(tiny_detector_config):
     with pytest.raises(InputError, match="anchor_sizes"):
-        tiny_config(anchor_sizes=(16, 32))
+        tiny_detector_config(anchor_sizes=(16, 32))
     with pytest.raises(InputError, match="returned_layers"):
-        tiny_config(returned_layers=(3, 4), anchor_sizes=(16, 32, 64))
+        tiny_detector_config(returned_layers=(3, 4), anchor_sizes=(16, 32, 64))
     with pytest.raises(InputError, match="backbone"):
-        tiny_config(backbone="vgg16")
+        tiny_detector_config(backbone="vgg16")
 
 
-def test_anchor_scales_multiply_anchors_per_location():
-    cfg = tiny_config(anchor_scales=(1.0, 1.5), aspect_ratios=(0.5, 1.0, 2.0))
+def test_anchor_scales_multiply_anchors_per_location(tiny_detector_config):
+    cfg = tiny_detector_config(anchor_scales=(1.0, 1.5), aspect_ratios=(0.5, 1.0, 2.0))
     net = ProposalNet(cfg)
     assert net.rpn.anchor_generator.num_anchors_per_location() == [6] * 4
     assert net.rpn.anchor_generator.sizes[0] == (16.0, 24.0)
