@@ -8,7 +8,9 @@ folder is absent.
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -22,3 +24,31 @@ def ego4d_dir() -> Path:
     if not (FIXTURES / "vq3d_val.json").is_file():
         pytest.skip(f"Ego4D fixtures not found at {FIXTURES}")
     return FIXTURES
+
+
+@pytest.fixture(scope="session")
+def write_random_model() -> Callable[..., Path]:
+    """``(path, detector, head, crop, seed=0) -> path``: writes a retrieval checkpoint (the
+    exported form ``load_retrieval_model`` reads) of a Siamese head with the ``head`` settings,
+    initialised at random after ``torch.manual_seed(seed)``; ``detector`` and ``crop`` are
+    stored as settings (the detector is built from them when the model is loaded)."""
+
+    def write(
+        path: Path,
+        detector: dict[str, Any],
+        head: dict[str, Any],
+        crop: dict[str, Any],
+        seed: int = 0,
+    ) -> Path:
+        import torch
+
+        from egoloc.models.siamese import HeadConfig, SiameseHead
+
+        torch.manual_seed(seed)
+        model = SiameseHead(HeadConfig(**head))
+        hyper_parameters = {"detector": detector, "head": head, "crop": crop}
+        state_dict = {f"head.{k}": v for k, v in model.state_dict().items()}
+        torch.save({"hyper_parameters": hyper_parameters, "state_dict": state_dict}, path)
+        return path
+
+    return write

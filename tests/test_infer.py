@@ -35,41 +35,23 @@ def _infer_module():
     return module
 
 
-def tiny_model(path: Path) -> Path:
-    """A checkpoint of a tiny randomly initialised detector and head: the plumbing under test
-    does not depend on what the model has learnt."""
-    import torch
-
-    from egoloc.models.siamese import HeadConfig, SiameseHead
-
-    detector = dict(
-        backbone="resnet18", weights=None, num_proposals=16, roi_size=4, min_size=120,
-        max_size=160, fpn_channels=16, returned_layers=[1, 2], anchor_sizes=[8, 16, 32],
-    )  # fmt: skip
-    head_config = dict(in_channels=16, channels=16, num_blocks=1, hidden=16, embed_dim=8, groups=4)
-    torch.manual_seed(0)
-    head = SiameseHead(HeadConfig(**head_config))
-    torch.save(
-        {
-            "hyper_parameters": {
-                "detector": detector,
-                "head": head_config,
-                "crop": {"context": 4, "size": 32},
-            },
-            "state_dict": {f"head.{k}": v for k, v in head.state_dict().items()},
-        },
-        path,
-    )
-    return path
+# a tiny randomly initialised detector and head: the plumbing under test does not depend on
+# what the model has learnt
+TINY_DETECTOR = dict(
+    backbone="resnet18", weights=None, num_proposals=16, roi_size=4, min_size=120,
+    max_size=160, fpn_channels=16, returned_layers=[1, 2], anchor_sizes=[8, 16, 32],
+)  # fmt: skip
+TINY_HEAD = dict(in_channels=16, channels=16, num_blocks=1, hidden=16, embed_dim=8, groups=4)
+TINY_CROP = {"context": 4, "size": 32}
 
 
 @pytest.fixture(scope="module")
-def sharded_run(tmp_path_factory):
+def sharded_run(tmp_path_factory, write_random_model):
     """The embedded default's code path (no --data) on a tiny world, as two shards."""
     infer = _infer_module()
     infer.DEFAULT_WORLD = TINY_WORLD
     out = tmp_path_factory.mktemp("infer")
-    model = tiny_model(out / "model.pt")
+    model = write_random_model(out / "model.pt", TINY_DETECTOR, TINY_HEAD, TINY_CROP)
     first = run(infer, out=out, model=model, num_shards=2, shard_index=0)
     partial = run(infer, out=out, model=model, num_shards=2, merge=True)
     second = run(infer, out=out, model=model, num_shards=2, shard_index=1)
@@ -155,9 +137,9 @@ def test_settings_change_reruns_only_localisation_and_cli_reports(sharded_run, c
     assert code == 0 and "Succ" in capsys.readouterr().out
 
 
-def test_bad_dataset_and_shard_settings_are_clear_errors(tmp_path, capsys):
+def test_bad_dataset_and_shard_settings_are_clear_errors(tmp_path, capsys, write_random_model):
     infer = _infer_module()
-    model = tiny_model(tmp_path / "model.pt")
+    model = write_random_model(tmp_path / "model.pt", TINY_DETECTOR, TINY_HEAD, TINY_CROP)
     assert infer.cli(["--data", str(tmp_path / "nowhere"), "--model", str(model)]) == 2
     assert "nowhere" in capsys.readouterr().err
     # a missing model is told at once, before any world is made

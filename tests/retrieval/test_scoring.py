@@ -351,21 +351,10 @@ def test_retrieve_dataset_refusals(source: FrameSource, tmp_path: Path) -> None:
         retrieve_dataset(manifest, FakeModel(), tmp_path / "w", clips=["clip-9"])
 
 
-def test_retrieve_command(source: FrameSource, tmp_path: Path, capsys) -> None:
+def test_retrieve_command(source: FrameSource, tmp_path: Path, capsys, write_random_model) -> None:
     """``egoloc retrieve`` with a checkpoint file (random tiny head, random detector)."""
-    head = SiameseHead(HeadConfig(**TINY_HEAD))
-    ckpt = tmp_path / "model.pt"
-    torch.save(
-        {
-            "hyper_parameters": {
-                "detector": TINY_DETECTOR,
-                "head": TINY_HEAD,
-                "crop": {"context": 2, "size": 32},
-            },
-            "state_dict": {f"head.{k}": v for k, v in head.state_dict().items()},
-        },
-        ckpt,
-    )
+    crop = {"context": 2, "size": 32}
+    ckpt = write_random_model(tmp_path / "model.pt", TINY_DETECTOR, TINY_HEAD, crop)
     manifest = write_dataset(tmp_path / "data", source, [RED_Q, GREEN_Q])
     out = tmp_path / "out" / "vq2d.json"
     argv = [
