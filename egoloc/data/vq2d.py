@@ -352,14 +352,19 @@ class VQ2DSamples(Dataset):
         """The sample's frame ``(3, H, W)`` and its box ``(4,)`` in its pixels, or ``None``
         (warned) when the file cannot be read."""
         s = self.samples[index]
-        q = self.queries[s.query]
+        image = self._read(self.queries[s.query], s.box.frame_number)
+        if image is None:
+            return None
+        return image_to_tensor(image), self.gt_box(index, image.shape[1], image.shape[0])
+
+    def _read(self, q: TrainQuery, frame_number: int) -> np.ndarray | None:
+        """Frame ``frame_number`` of ``q``'s clip, or ``None`` (warned, counted) if unreadable."""
         try:
-            image = q.frames.read(q.key.clip_uid, s.box.frame_number)
+            return q.frames.read(q.key.clip_uid, frame_number)
         except InputError as e:
             self.unreadable += 1
             log.warning("sample skipped (%d so far): %s", self.unreadable, e)
             return None
-        return image_to_tensor(image), self.gt_box(index, image.shape[1], image.shape[0])
 
     def gt_box(self, index: int, width: int, height: int) -> Tensor:
         """The sample's box ``(4,)`` float32 in the pixels of its ``width x height`` frame."""
@@ -368,11 +373,8 @@ class VQ2DSamples(Dataset):
     def crop(self, query: int, variant: int) -> Tensor | None:
         """Crop ``variant`` of a query, ``(3, s, s)``; ``None`` (warned) if unreadable."""
         q = self.queries[query]
-        try:
-            image = q.frames.read(q.key.clip_uid, q.crop.frame_number)
-        except InputError as e:
-            self.unreadable += 1
-            log.warning("sample skipped (%d so far): %s", self.unreadable, e)
+        image = self._read(q, q.crop.frame_number)
+        if image is None:
             return None
         box = scaled_box(q.crop, image.shape[1], image.shape[0])
         if variant == 0 or self.augment is None:
