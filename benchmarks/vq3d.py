@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import logging
 import statistics
 import sys
@@ -32,6 +31,7 @@ from egoloc.geometry.sfm import SfMConfig
 from egoloc.models.module import DEFAULT_CHECKPOINT, load_retrieval_model
 from egoloc.pipeline import Dataset, PipelineConfig, predictions_for, run_dataset
 from egoloc.retrieval.peaks import PeakConfig
+from egoloc.utils.io import write_json
 from egoloc.vq3d import LocalizationConfig
 
 REPO = Path(__file__).resolve().parents[1]
@@ -114,8 +114,7 @@ def main(argv: list[str] | None = None) -> int:
             f"{f(m['angle'], 3):>8}{f(m['qwp']):>8}"
         )
     print("seconds per clip: " + ", ".join(f"{k} {v:.1f}" for k, v in out["s_per_clip"].items()))
-    args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps(out, indent=2) + "\n")
+    write_json(args.json, out)
     return 0
 
 
