@@ -439,9 +439,7 @@ def merge_shards(
         if not path.is_file():
             missing.append(i)
             continue
-        data = read_json(path)
-        if not isinstance(data, dict) or data.get("format") != SHARD_FORMAT:
-            raise InputError(path, "format", f'"{SHARD_FORMAT}"')
+        data = read_json(path, SHARD_FORMAT)
         if settings is None:
             settings = data.get("settings")
         elif data.get("settings") != settings:

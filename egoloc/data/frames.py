@@ -50,7 +50,8 @@ class FrameSource:
         return self.root / self.pattern.format(clip_uid=clip_uid, frame_number=int(frame_number))
 
     def read(self, clip_uid: str, frame_number: int) -> np.ndarray:
-        """Read one frame as RGB uint8 ``(H, W, 3)``; :class:`InputError` if missing or unreadable."""
+        """Read one frame as RGB uint8 ``(H, W, 3)``; :class:`InputError` if missing or
+        unreadable."""
         path = self.path(clip_uid, frame_number)
         if not path.is_file():
             raise InputError(path, None, f"frame {frame_number} of clip {clip_uid} (file missing)")

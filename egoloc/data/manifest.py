@@ -71,14 +71,7 @@ class Manifest:
         path = Path(path)
         if path.is_dir():
             path = path / MANIFEST_NAME
-        data = read_json(path)
-        if not isinstance(data, dict) or data.get("format") != FORMAT:
-            raise InputError(
-                path,
-                "format",
-                f'"{FORMAT}"',
-                data.get("format") if isinstance(data, dict) else data,
-            )
+        data = read_json(path, FORMAT)
         root = path.parent
 
         def opt(key: str) -> Path | None:

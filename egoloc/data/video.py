@@ -149,10 +149,7 @@ class DecodedVideo:
     def load(cls, out_dir: str | os.PathLike[str]) -> DecodedVideo:
         """Read the index a decode wrote into ``out_dir``."""
         path = Path(out_dir) / INDEX_NAME
-        data = read_json(path)
-        if not isinstance(data, dict) or data.get("format") != FORMAT:
-            got = data.get("format") if isinstance(data, dict) else type(data).__name__
-            raise InputError(path, "format", f'"{FORMAT}"', got)
+        data = read_json(path, FORMAT)
         try:
             times = np.asarray(data["times"], dtype=np.float64).reshape(-1)
             brightness = np.asarray(data["brightness"], dtype=np.float64).reshape(-1)

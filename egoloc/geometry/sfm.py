@@ -356,14 +356,7 @@ class ClipPoses:
         """
         directory = Path(directory)
         meta_path, npz_path = directory / POSES_JSON, directory / POSES_NPZ
-        meta = read_json(meta_path)
-        if not isinstance(meta, dict) or meta.get("format") != _FORMAT:
-            raise InputError(
-                meta_path,
-                "format",
-                f'"{_FORMAT}"',
-                meta.get("format") if isinstance(meta, dict) else meta,
-            )
+        meta = read_json(meta_path, _FORMAT)
         try:
             with np.load(npz_path, allow_pickle=False) as z:
                 arrays = {k: z[k] for k in z.files}

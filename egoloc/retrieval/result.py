@@ -273,10 +273,7 @@ class VQ2DResult:
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> VQ2DResult:
         """Read a result JSON; :class:`InputError` names the file and field when it is bad."""
-        data = read_json(path)
-        if not isinstance(data, dict) or data.get("format") != FORMAT:
-            got = data.get("format") if isinstance(data, dict) else type(data).__name__
-            raise InputError(path, "format", f'"{FORMAT}"', got)
+        data = read_json(path, FORMAT)
         if data.get("version") != VERSION:
             raise InputError(path, "version", str(VERSION), data.get("version"))
         queries = data.get("queries")

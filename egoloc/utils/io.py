@@ -66,10 +66,19 @@ def write_json(path: str | os.PathLike[str], data: Any, indent: int | None = 2) 
         f.write("\n")
 
 
-def read_json(path: str | os.PathLike[str]) -> Any:
+def read_json(path: str | os.PathLike[str], format: str | None = None) -> Any:
     """Read a JSON file, raising :class:`InputError` naming the file when it is missing or
-    malformed (with the line and column of the first error)."""
+    malformed (with the line and column of the first error); with ``format``, the file must be
+    an object whose ``"format"`` field is that tag (egoloc's own files carry one)."""
     path = Path(path)
+    data = _parse_json(path)
+    if format is not None and (not isinstance(data, dict) or data.get("format") != format):
+        got = data.get("format") if isinstance(data, dict) else type(data).__name__
+        raise InputError(path, "format", f'"{format}"', got)
+    return data
+
+
+def _parse_json(path: Path) -> Any:
     try:
         text = path.read_text()
     except FileNotFoundError:
@@ -81,9 +90,7 @@ def read_json(path: str | os.PathLike[str]) -> Any:
     try:
         return json.loads(text)
     except json.JSONDecodeError as e:
-        raise InputError(
-            path, f"line {e.lineno} column {e.colno}", "valid JSON", e.msg
-        ) from None
+        raise InputError(path, f"line {e.lineno} column {e.colno}", "valid JSON", e.msg) from None
 
 
 def _canonical(obj: Any) -> Any:

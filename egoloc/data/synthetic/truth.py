@@ -155,11 +155,7 @@ def truth_folder(manifest_or_dir: Manifest | str | os.PathLike[str]) -> Path:
 def load_world(manifest_or_dir: Manifest | str | os.PathLike[str]) -> dict[str, Any]:
     """The parsed ``world.json`` of a dataset (format checked)."""
     path = truth_folder(manifest_or_dir) / "world.json"
-    data = read_json(path)
-    if not isinstance(data, dict) or data.get("format") != TRUTH_FORMAT:
-        got = data.get("format") if isinstance(data, dict) else data
-        raise InputError(path, "format", f'"{TRUTH_FORMAT}"', got)
-    return data
+    return read_json(path, TRUTH_FORMAT)
 
 
 def _objects(scene: dict[str, Any]) -> tuple[ObjectTruth, ...]:
