@@ -5,7 +5,7 @@ trainer:
   accelerator: cpu
   devices: 1
   max_steps: 1500
-  val_check_interval: 500
+  val_check_interval: 250
   check_val_every_n_epoch: null
   log_every_n_steps: 25
   logger:
@@ -50,24 +50,24 @@ model:
     size: 32
   loss:
     iou_threshold: 0.5
-    proposals_per_sample: 24
+    proposals_per_sample: 128  # 24 saw too few of the junk proposals the search meets
     num_negatives: 64
     positive_fraction: 0.25
     cross_batch_negatives: true
-  optim:
-    name: sgd
-    lr: 0.02
+  optim:  # AdamW: SGD at lr 0.02 did not move this small head off a constant in 300 steps
+    name: adamw
+    lr: 0.002
     momentum: 0.9
     weight_decay: 0.0001
     warmup_steps: 100
-    milestones: [1000]
+    milestones: [1500]  # no decay within these 1500 steps
     gamma: 0.1
 data:
-  train: [work/synthetic/train]
+  train: [work/synthetic/train, work/synthetic/train2]
   val: [work/synthetic/val]
   batch_size: 16
   num_workers: 0
-  max_frames_per_track: 12
+  max_frames_per_track: 4
   crop_variants: 8
   cache: memory
   cache_dtype: float16
