@@ -53,7 +53,8 @@ DEFAULT_WORLD = {
     "frames": 120,
     "queries_per_clip": 3,
     "difficulty": "easy",
-    "size": (320, 240),
+    "width": 320,
+    "height": 240,
 }
 
 

@@ -160,3 +160,13 @@ def test_a_clip_without_frames_is_named(tmp_path):
 
     with pytest.raises(InputError, match="frames of clip"):
         clip_frames(FrameSource(tmp_path), "clip-x")
+
+
+def test_the_embedded_default_world_is_valid_and_small():
+    """The other tests swap in a tinier world; the real default must still be one the
+    generator accepts, and stay small enough for the 10-minute budget on 2 cores."""
+    from egoloc.data.synthetic.export import WorldSettings
+
+    settings = WorldSettings(**_infer_module().DEFAULT_WORLD)
+    assert settings.scenes * settings.clips_per_scene * settings.frames <= 300
+    assert settings.width * settings.height <= 320 * 240
