@@ -92,6 +92,21 @@ def test_scene_is_a_function_of_its_seed() -> None:
     assert not np.array_equal(a.room_size, c.room_size)
 
 
+def test_a_free_table_too_long_for_its_room_is_redrawn() -> None:
+    """Scene 11 of world seed 1002 draws free-standing tables longer than its 3.84 m room
+    leaves a walkway for (the layout used to fail inside numpy); it is made, and whatever
+    stands off the walls keeps 1.3 m around it."""
+    from egoloc.data.synthetic.export import WorldSettings, world_scene
+
+    scene = world_scene(1002, 11, WorldSettings(scenes=12))
+    length, width = scene.room_size[:2]
+    assert min(length, width) < 2.6 + 1.4  # too small for the longest table
+    for f in scene.furniture:
+        x0, y0, x1, y1 = f.footprint
+        gap = min(x0, y0, length - x1, width - y1)
+        assert gap < 1e-6 or gap >= 1.3 - 1e-6, (f.name, f.footprint)
+
+
 def test_trajectory_is_egocentric_and_sfm_friendly(scene) -> None:
     motion = MotionSettings(walk_speed=0.7, max_turn_speed=100.0)
     T = make_trajectory(scene, 120, np.random.default_rng(3), motion)

@@ -413,13 +413,13 @@ class _Builder:
         if min(L, W) >= 3.8:
             for _ in range(30):
                 tl, tw = rng.uniform(0.8, 1.4), rng.uniform(0.6, 0.9)
+                if L - 2.6 < tl or W - 2.6 < tw:  # no 1.3 m walkway around it: a smaller one
+                    continue
                 cx, cy = (
                     rng.uniform(1.3 + tl / 2, L - 1.3 - tl / 2),
                     rng.uniform(1.3 + tw / 2, W - 1.3 - tw / 2),
                 )
                 rect = (cx - tl / 2, cy - tw / 2, cx + tl / 2, cy + tw / 2)
-                if L - 2.6 < tl or W - 2.6 < tw:
-                    break
                 if not any(_rect_overlap(rect, t, 0.9) for t in taken):
                     four = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
                     taken.append(rect)
