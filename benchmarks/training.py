@@ -3,7 +3,7 @@
     python benchmarks/training.py --seed S --json OUT [--checkpoint CKPT]
 
 1. Makes validation scenes from seed S (a synthetic world the shipped model never saw: it was
-   trained on seed 1000; S = 1000 is refused) and evaluates the model on every response-track
+   trained on seeds 1000-1002, which are refused) and evaluates the model on every response-track
    frame: ``proposal_recall`` (some of the K proposals has IoU >= 0.5 with the object),
    ``top1_accuracy`` (the best-scored proposal has), ``ap`` (all query/proposal pairs).
    Goals: recall >= 0.90, top-1 >= 0.70.
@@ -35,7 +35,8 @@ from egoloc.models.module import DEFAULT_CHECKPOINT, SiameseModule, module_from_
 from egoloc.models.siamese import HeadConfig, SiameseHead
 from egoloc.utils.io import write_json
 
-TRAINING_SEED = 1000  # the seed of the shipped model's training world (egoloc/assets/README.md)
+# the seeds of the shipped model's training worlds (egoloc/assets/README.md)
+TRAINING_SEEDS = (1000, 1001, 1002)
 GOALS = {"proposal_recall": 0.90, "top1_accuracy": 0.70}
 
 
@@ -91,8 +92,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--threads", type=int, default=2)
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
-    if args.seed == TRAINING_SEED:
-        parser.error(f"seed {TRAINING_SEED} made the training scenes; pick another")
+    if args.seed in TRAINING_SEEDS:
+        parser.error(f"seed {args.seed} made training scenes of the shipped model; pick another")
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
 

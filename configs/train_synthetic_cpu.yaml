@@ -4,8 +4,8 @@ seed_everything: 0
 trainer:
   accelerator: cpu
   devices: 1
-  max_steps: 1500
-  val_check_interval: 250
+  max_steps: 3000
+  val_check_interval: 500
   check_val_every_n_epoch: null
   log_every_n_steps: 25
   logger:
@@ -60,11 +60,13 @@ model:
     momentum: 0.9
     weight_decay: 0.0001
     warmup_steps: 100
-    milestones: [1500]  # no decay within these 1500 steps
+    milestones: [3000]  # a constant rate after the warm-up
     gamma: 0.1
 data:
-  train: [work/synthetic/train, work/synthetic/train2]
-  val: [work/synthetic/val]
+  # scenes the detector never saw: on the detector's own training scenes its p3 features
+  # tell the memorised instances apart and the head overfits to them (val AP 0.13 vs 0.32)
+  train: [work/synthetic/train3]
+  val: [work/synthetic/val2]
   batch_size: 16
   num_workers: 0
   max_frames_per_track: 4
