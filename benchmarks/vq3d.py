@@ -56,8 +56,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", type=Path, required=True)
     p.add_argument("--work", type=Path, default=None, help="folder for the world and caches")
+    # 9 queries a clip are 3 annotations; the first of each scene's first clip is 2D-only
+    # (as in Ego4D), so 6 of them are VQ3D queries (with 4 only one was)
     add_world_arguments(
-        p, WorldSettings(scenes=3, clips_per_scene=1, frames=200, queries_per_clip=4)
+        p, WorldSettings(scenes=3, clips_per_scene=1, frames=200, queries_per_clip=9)
     )
     p.add_argument("--model", type=Path, default=DEFAULT_CHECKPOINT)
     p.add_argument("--depth-weights", type=Path, default=None)

@@ -1,9 +1,10 @@
 """The paper's ablations on a dataset with ground truth: one table each.
 
 * ``strategy``: response-frame selection (last peak, top peak, all peaks, the true track);
-* ``aggregation``: fusing the per-view points (last, mean, NMS, detection-score weighted);
+* ``aggregation``: fusing the per-view points (last, mean, NMS, detection-score weighted) of
+  the frames of a peak window (:data:`MULTI_VIEW`);
 * ``depth``: the depth source (network, SfM points, true depth, true depth with scale or
-  shift noise, random depth) and N-view triangulation without depth;
+  shift noise, random depth) and N-view triangulation of a peak window's views, without depth;
 * ``window``: ``peak_window`` selection for several thresholds.
 
 Poses and retrieval scores are computed once per clip (the pipeline's caches); every row only
@@ -39,6 +40,16 @@ def _loc(**kw: Any) -> Variant:
     return lambda c: dataclasses.replace(c, localization=dataclasses.replace(c.localization, **kw))
 
 
+MULTI_VIEW = _peaks(strategy="peak_window", window_ratio=0.8)
+"""The selection of the rows that fuse several views: one last peak is one view, on which every
+aggregation gives the same point and triangulation none; the paper fuses the frames around
+the peak."""
+
+
+def _multi_view(**kw: Any) -> Variant:
+    return lambda c: _loc(**kw)(MULTI_VIEW(c))
+
+
 TABLES: dict[str, list[tuple[str, Variant]]] = {
     "strategy": [
         ("last peak", _peaks(strategy="last_peak")),
@@ -46,7 +57,10 @@ TABLES: dict[str, list[tuple[str, Variant]]] = {
         ("all peaks", _peaks(strategy="all_peaks")),
         ("true track (oracle)", _peaks(strategy="gt_track")),
     ],
-    "aggregation": [(name, _loc(aggregation=name)) for name in ("last", "mean", "nms", "weighted")],
+    "aggregation": [
+        (f"{name} (peak window 0.8)", _multi_view(aggregation=name))
+        for name in ("last", "mean", "nms", "weighted")
+    ],
     "depth": [
         ("network", _loc(depth="network")),
         ("SfM points", _loc(depth="sfm")),
@@ -60,7 +74,7 @@ TABLES: dict[str, list[tuple[str, Variant]]] = {
             _loc(depth="noisy:true", depth_settings={"shift_sigma": 0.2}),
         ),
         ("random depth", _loc(depth="random")),
-        ("triangulation (no depth)", _loc(method="triangulate")),
+        ("triangulation (no depth, peak window 0.8)", _multi_view(method="triangulate")),
     ],
     "window": [
         (f"peak window, ratio {r}", _peaks(strategy="peak_window", window_ratio=r))

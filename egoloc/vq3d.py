@@ -53,6 +53,9 @@ class LocalizationConfig:
         depth_settings: extra settings of the depth source (``min_points``, ``shrink``,
             ``weights``, ``scale_sigma``, ...).
         min_score: response frames whose score is below it are not used.
+        max_reprojection_px: a triangulated point whose median reprojection error over the
+            views exceeds this is refused (the views do not see one point: some box is on
+            something else, and least squares then lands anywhere along the rays).
     """
 
     method: Literal["backproject", "triangulate"] = "backproject"
@@ -61,6 +64,7 @@ class LocalizationConfig:
     depth: str = "sfm"
     depth_settings: dict[str, Any] = field(default_factory=dict)
     min_score: float = 0.0
+    max_reprojection_px: float = 20.0
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -193,9 +197,17 @@ def localize_query(
         if len(used) < 2:
             return missing("triangulation needs two posed response frames", frames, scores)
         try:
-            world, _ = triangulate(centers, poses.camera, np.stack([u[1] for u in used]))
+            world, errors = triangulate(centers, poses.camera, np.stack([u[1] for u in used]))
         except ValueError as e:
             return missing(f"triangulation failed: {e}", frames, scores)
+        residual = float(np.median(errors))
+        if residual > config.max_reprojection_px:
+            return missing(
+                f"triangulation refused: the views disagree (median reprojection error "
+                f"{residual:.0f} px > {config.max_reprojection_px:g})",
+                frames,
+                scores,
+            )
         points = np.zeros((0, 3))
     else:
         if depth is None:

@@ -98,6 +98,20 @@ def test_triangulation_needs_no_depth():
     np.testing.assert_allclose(loc.world, OBJECT, atol=1e-6)
 
 
+def test_triangulation_of_views_that_disagree_is_refused():
+    """Two boxes of three on something else: least squares puts the point where no view sees
+    it; a median reprojection error above the limit gives a null with the reason."""
+    poses = _poses(EYES)
+    resp = _response(poses, [0, 2, 3], [0.9, 0.8, 0.7], query_frame=4)
+    x1, y1, x2, y2 = resp.selected[1].box
+    resp.selected[1] = SelectedFrame(2, (x1 + 40, y1 + 25, x2 + 40, y2 + 25), 0.8)
+    resp.selected[2] = SelectedFrame(3, (x1 - 40, y1 - 25, x2 - 40, y2 - 25), 0.7)
+    loc = localize_query(resp, poses, None, LocalizationConfig(method="triangulate"))
+    assert loc.world is None and "views disagree" in loc.reason
+    lenient = LocalizationConfig(method="triangulate", max_reprojection_px=1e9)
+    assert localize_query(resp, poses, None, lenient).world is not None
+
+
 def test_unposed_query_frame_gives_a_world_point_but_no_query_vector():
     poses = _poses(EYES)
     poses.source[4] = "none"

@@ -1,0 +1,53 @@
+"""The ablation tables: what each row changes, and how the tables are written."""
+
+from __future__ import annotations
+
+from egoloc.ablation import TABLES, format_tables
+from egoloc.pipeline import PipelineConfig
+
+
+def _rows(table: str) -> dict[str, PipelineConfig]:
+    return {label: variant(PipelineConfig()) for label, variant in TABLES[table]}
+
+
+def test_the_tables_have_the_papers_rows():
+    assert set(TABLES) == {"strategy", "aggregation", "depth", "window"}
+    strategies = [c.peaks.strategy for c in _rows("strategy").values()]
+    assert strategies == ["last_peak", "top_peak", "all_peaks", "gt_track"]
+    ratios = [c.peaks.window_ratio for c in _rows("window").values()]
+    assert ratios == [0.5, 0.7, 0.8, 0.9] and len(set(ratios)) == 4
+
+
+def test_fusing_rows_select_several_views_and_change_only_their_setting():
+    base = PipelineConfig()
+    aggregations = _rows("aggregation")
+    assert [c.localization.aggregation for c in aggregations.values()] == [
+        "last", "mean", "nms", "weighted",
+    ]  # fmt: skip
+    depth = _rows("depth")
+    triangulation = next(c for label, c in depth.items() if label.startswith("triangulation"))
+    for c in [*aggregations.values(), triangulation]:
+        assert c.peaks.strategy == "peak_window" and c.peaks.window_ratio == 0.8
+        assert c.sfm == base.sfm and c.localization.depth == base.localization.depth
+    assert triangulation.localization.method == "triangulate"
+    sources = [c.localization.depth for c in depth.values()]
+    assert sources[:6] == ["network", "sfm", "true", "noisy:true", "noisy:true", "random"]
+    assert all(c.peaks == base.peaks for c in list(depth.values())[:6])
+
+
+def test_format_tables_by_hand():
+    rows = {
+        "depth": [
+            {"variant": "SfM points", "succ": 50.0, "succ_star": 100.0, "l2": 0.123,
+             "angle": None, "qwp": 75.0},
+            {"variant": "network", "skipped": "no depth weights given"},
+        ]
+    }  # fmt: skip
+    assert format_tables(rows).splitlines() == [
+        "## depth",
+        "",
+        "| variant | Succ % | Succ* % | L2 m | Angle rad | QwP % |",
+        "|---|---|---|---|---|---|",
+        "| SfM points | 50.00 | 100.00 | 0.12 | - | 75.00 |",
+        "| network | skipped: no depth weights given | | | | |",
+    ]
