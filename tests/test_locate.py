@@ -507,8 +507,8 @@ def test_an_object_never_seen_is_not_found(synthetic_case):
 @pytest.mark.slow
 @pytest.mark.xfail(
     strict=True,
-    reason="the shipped synthetic model is below issue 4's retrieval goals (top-1 0.27 on "
-    "held-out scenes): on this walk no frame scores a sighting (best 0.54 raw, below 0.5 once "
+    reason="the shipped synthetic model is below issue 4's retrieval goals (top-1 0.41 on "
+    "held-out scenes): on this walk no frame scores a sighting (best 0.50 raw, below 0.5 once "
     "smoothed); strict, so a model that passes turns this into a failure to remove the mark",
 )
 def test_the_shipped_model_finds_the_object_of_a_synthetic_video(synthetic_case, capsys):
