@@ -17,7 +17,8 @@ pipeline:
     prominence: 0.2
     wlen: 50
     rel_height: 0.5
-    strategy: last_peak
+    strategy: peak_window   # every peak and the frames around it scoring >= 0.8 x it
+    window_ratio: 0.8
   localization:
     method: backproject
     aggregation: weighted
