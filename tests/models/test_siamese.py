@@ -59,7 +59,7 @@ def test_embeddings_are_unit_vectors_spread_from_the_start(head):
     head.train()
     emb = head.embed(torch.randn(64, 16, 5, 5).abs())  # positive features share a component
     torch.testing.assert_close(emb.norm(dim=1), torch.ones(64))
-    cos = emb @ emb.T
+    cos = (emb @ emb.T).detach()
     assert float(cos[~torch.eye(64, dtype=torch.bool)].mean().abs()) < 0.1
 
 
