@@ -1,7 +1,8 @@
 """Benchmark of VQ2D retrieval on the synthetic world (a benchmark, not a test).
 
-On a synthetic world made from ``--seed`` (not 1000 or 2000, the worlds the shipped model was
-trained and selected on), with the shipped retrieval model (or ``--checkpoint``), it reports:
+On a synthetic world made from ``--seed`` (not one of ``SHIPPED_MODEL_SEEDS``, the worlds the
+shipped model was trained and validated on), with the shipped retrieval model (or
+``--checkpoint``), it reports:
 
 - ``selected_precision``: per selection strategy, the fraction of selected response frames whose
   box holds the query's object (IoU >= 0.5 with the object's true box in that frame), over every
@@ -42,15 +43,18 @@ from egoloc.data.synthetic.cli import add_world_arguments, world_settings
 from egoloc.data.synthetic.export import WorldSettings, generate_world
 from egoloc.data.synthetic.truth import load_clip_truth, query_object
 from egoloc.data.vq2d import image_to_tensor
-from egoloc.models.module import DEFAULT_CHECKPOINT, RetrievalModel, load_retrieval_model
+from egoloc.models.module import (
+    DEFAULT_CHECKPOINT,
+    SHIPPED_MODEL_SEEDS,
+    RetrievalModel,
+    load_retrieval_model,
+)
 from egoloc.retrieval.peaks import STRATEGIES, PeakConfig
 from egoloc.retrieval.scoring import ScoringConfig, model_identity, score_clip
 from egoloc.utils.io import write_json
 
 log = logging.getLogger("egoloc.benchmarks.retrieval")
 IOU = 0.5
-# the worlds the shipped model was trained and selected on (egoloc/assets/README.md)
-SEEN_SEEDS = (1000, 2000)
 
 
 WORLD = WorldSettings(
@@ -187,7 +191,7 @@ def speed_figures(
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(argv)
-    if args.seed in SEEN_SEEDS and args.checkpoint == str(DEFAULT_CHECKPOINT):
+    if args.seed in SHIPPED_MODEL_SEEDS and args.checkpoint == str(DEFAULT_CHECKPOINT):
         raise SystemExit(f"seed {args.seed} made the shipped model's training data: pick another")
     setup_logging()
     torch.set_num_threads(args.threads)

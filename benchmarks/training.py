@@ -3,9 +3,10 @@
     python benchmarks/training.py --seed S --json OUT [--checkpoint CKPT]
 
 1. Makes validation scenes from seed S (a synthetic world the shipped model never saw: it was
-   trained on seeds 1000-1002, which are refused) and evaluates the model on every response-track
-   frame: ``proposal_recall`` (some of the K proposals has IoU >= 0.5 with the object),
-   ``top1_accuracy`` (the best-scored proposal has), ``ap`` (all query/proposal pairs).
+   trained and validated on ``SHIPPED_MODEL_SEEDS``, which are refused) and evaluates the model
+   on every response-track frame: ``proposal_recall`` (some of the K proposals has IoU >= 0.5
+   with the object), ``top1_accuracy`` (the best-scored proposal has), ``ap`` (all
+   query/proposal pairs).
    Goals: recall >= 0.90, top-1 >= 0.70.
 2. Measures head-training throughput (samples/s, optimiser steps included) on those scenes'
    samples with the model's settings, once reading the feature cache and once running the
@@ -31,12 +32,15 @@ from lightning import Trainer
 from egoloc.data.synthetic.export import WorldSettings, generate_world
 from egoloc.data.vq2d import VQ2DDataModule
 from egoloc.models.detector import read_checkpoint, resolve_weights
-from egoloc.models.module import DEFAULT_CHECKPOINT, SiameseModule, module_from_checkpoint
+from egoloc.models.module import (
+    DEFAULT_CHECKPOINT,
+    SHIPPED_MODEL_SEEDS,
+    SiameseModule,
+    module_from_checkpoint,
+)
 from egoloc.models.siamese import HeadConfig, SiameseHead
 from egoloc.utils.io import write_json
 
-# the seeds of the shipped model's training worlds (egoloc/assets/README.md)
-TRAINING_SEEDS = (1000, 1001, 1002)
 GOALS = {"proposal_recall": 0.90, "top1_accuracy": 0.70}
 
 
@@ -92,8 +96,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--threads", type=int, default=2)
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
-    if args.seed in TRAINING_SEEDS:
-        parser.error(f"seed {args.seed} made training scenes of the shipped model; pick another")
+    if args.seed in SHIPPED_MODEL_SEEDS:
+        parser.error(f"seed {args.seed} made the shipped model's training data; pick another")
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
 
