@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from egoloc.evaluation import evaluate
-from egoloc.pipeline import Dataset, PipelineConfig, predictions_for, run_dataset
+from egoloc.pipeline import Dataset, PipelineConfig, default_peaks, predictions_for, run_dataset
 from egoloc.utils.io import atomic_write, write_json
 
 log = logging.getLogger("egoloc.ablation")
@@ -40,10 +40,11 @@ def _loc(**kw: Any) -> Variant:
     return lambda c: dataclasses.replace(c, localization=dataclasses.replace(c.localization, **kw))
 
 
-MULTI_VIEW = _peaks(strategy="peak_window", window_ratio=0.8)
-"""The selection of the rows that fuse several views: one last peak is one view, on which every
-aggregation gives the same point and triangulation none; the paper fuses the frames around
-the peak."""
+_WINDOW = default_peaks().window_ratio
+MULTI_VIEW = _peaks(strategy=default_peaks().strategy, window_ratio=_WINDOW)
+"""The selection of the rows that fuse several views, the pipeline's default
+(:func:`egoloc.pipeline.default_peaks`): one last peak is one view, on which every aggregation
+gives the same point and triangulation none; the paper fuses the frames around the peak."""
 
 
 def _multi_view(**kw: Any) -> Variant:
@@ -58,7 +59,7 @@ TABLES: dict[str, list[tuple[str, Variant]]] = {
         ("true track (oracle)", _peaks(strategy="gt_track")),
     ],
     "aggregation": [
-        (f"{name} (peak window 0.8)", _multi_view(aggregation=name))
+        (f"{name} (peak window {_WINDOW})", _multi_view(aggregation=name))
         for name in ("last", "mean", "nms", "weighted")
     ],
     "depth": [
@@ -74,7 +75,7 @@ TABLES: dict[str, list[tuple[str, Variant]]] = {
             _loc(depth="noisy:true", depth_settings={"shift_sigma": 0.2}),
         ),
         ("random depth", _loc(depth="random")),
-        ("triangulation (no depth, peak window 0.8)", _multi_view(method="triangulate")),
+        (f"triangulation (no depth, peak window {_WINDOW})", _multi_view(method="triangulate")),
     ],
     "window": [
         (f"peak window, ratio {r}", _peaks(strategy="peak_window", window_ratio=r))
