@@ -114,8 +114,8 @@ def main(
             raise InputError(
                 model,
                 None,
-                "a retrieval model checkpoint (pass --model, or build the shipped synthetic "
-                "one with the recipe in egoloc/assets/README.md)",
+                "an existing retrieval model checkpoint (--model; without it the shipped "
+                "synthetic one, which egoloc/assets/README.md rebuilds)",
             )
     if data is None:
         data = default_world(out, world_seed)

@@ -170,3 +170,12 @@ def test_the_embedded_default_world_is_valid_and_small():
     settings = WorldSettings(**_infer_module().DEFAULT_WORLD)
     assert settings.scenes * settings.clips_per_scene * settings.frames <= 300
     assert settings.width * settings.height <= 320 * 240
+
+
+def test_a_missing_model_is_told_before_any_work(tmp_path):
+    from egoloc.errors import InputError
+
+    missing = tmp_path / "no-model.pt"
+    with pytest.raises(InputError, match="no-model.pt.*an existing retrieval model checkpoint"):
+        _infer_module().main(out=tmp_path / "out", model=missing)
+    assert not (tmp_path / "out" / "world").exists()  # no world made, no SfM run
