@@ -53,3 +53,13 @@ def test_the_format_tag_is_checked(tmp_path):
 def test_settings_hash_ignores_key_order_and_sees_values():
     assert settings_hash({"a": 1, "b": [1, 2]}) == settings_hash({"b": [1, 2], "a": 1})
     assert settings_hash({"a": 1}) != settings_hash({"a": 2})
+
+
+def test_a_missing_dataset_is_named_as_a_dataset(tmp_path):
+    from egoloc.data.manifest import Manifest
+
+    with pytest.raises(InputError, match=r"nowhere: expected a dataset folder \(holding manifest"):
+        Manifest.load(tmp_path / "nowhere")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(InputError, match=r"empty/manifest.json: expected an existing file"):
+        Manifest.load(tmp_path / "empty")

@@ -69,6 +69,8 @@ class Manifest:
     def load(cls, path: str | os.PathLike[str]) -> Manifest:
         """Read ``path`` (a manifest file, or a folder holding ``manifest.json``)."""
         path = Path(path)
+        if not path.exists():
+            raise InputError(path, None, f"a dataset folder (holding {MANIFEST_NAME}) or its file")
         if path.is_dir():
             path = path / MANIFEST_NAME
         data = read_json(path, FORMAT)
