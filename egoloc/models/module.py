@@ -45,6 +45,8 @@ SHIPPED_MODEL_SEEDS = (1000, 1001, 1002, 2000, 2001)
 """Seeds of the synthetic worlds the shipped model was trained (1000-1002) and validated
 (2000, 2001) on (``egoloc/assets/README.md``): benchmarks of that model refuse them."""
 EXPORT_FORMAT = "egoloc-retrieval-model"
+HPARAM_SECTIONS = ("detector", "head", "crop", "loss", "optim", "score")
+"""The settings a checkpoint records (``hyper_parameters``); a section it lacks is defaulted."""
 
 
 @dataclass
@@ -113,6 +115,37 @@ class OptimConfig:
         return warm * self.gamma ** sum(step >= m for m in self.milestones)
 
 
+@dataclass
+class ScoreConfig:
+    """How a proposal's retrieval score is made from the head and the detector (the training
+    loss never uses it: it trains the head alone).
+
+    ``score = similarity ** (1 - w) * objectness ** w``, a weighted geometric mean of the
+    head's similarity (the sigmoid of its logit) and the RPN's objectness, both in ``[0, 1]``,
+    so the score stays in ``[0, 1]`` and a proposal whose two values agree keeps that value.
+
+    Args:
+        objectness_weight: ``w`` in ``[0, 1]``; 0 (the paper) scores by the head alone.
+    """
+
+    objectness_weight: float = 0.0
+
+    def __post_init__(self) -> None:
+        self.objectness_weight = float(self.objectness_weight)
+        if not 0.0 <= self.objectness_weight <= 1.0:
+            raise InputError(
+                "score config", "objectness_weight", "a number in [0, 1]", self.objectness_weight
+            )
+
+    def combine(self, similarity: Tensor, objectness: Tensor) -> Tensor:
+        """Scores of the shape of ``similarity`` (e.g. ``(Q, N)``) from it and the proposals'
+        ``objectness`` (broadcast against it, e.g. ``(N,)``), all in ``[0, 1]``."""
+        w = self.objectness_weight
+        if w == 0.0:
+            return similarity
+        return similarity.pow(1.0 - w) * objectness.to(similarity).pow(w)
+
+
 def _as(cls: type, value: Any) -> Any:
     """A config dataclass from itself, a dict (as saved in a checkpoint) or ``None``."""
     if value is None:
@@ -147,6 +180,7 @@ class SiameseModule(LightningModule):
         crop: visual crop preprocessing (handed to the data module by :meth:`setup`).
         loss: labels and mining.
         optim: optimiser and schedule.
+        score: how validation and retrieval score a proposal (head and objectness).
         init_from: a checkpoint (Lightning or exported) whose head weights start the training:
             fine-tuning on new data, with a fresh optimiser.
     """
@@ -158,6 +192,7 @@ class SiameseModule(LightningModule):
         crop: CropConfig | None = None,
         loss: LossConfig | None = None,
         optim: OptimConfig | None = None,
+        score: ScoreConfig | None = None,
         init_from: str | None = None,
     ) -> None:
         super().__init__()
@@ -166,6 +201,7 @@ class SiameseModule(LightningModule):
         self.crop = _as(CropConfig, crop)
         self.loss_config = _as(LossConfig, loss)
         self.optim = _as(OptimConfig, optim)
+        self.score_config = _as(ScoreConfig, score)
         _check_head_matches(self.detector_config, self.head_config)
         # plain dicts, so a checkpoint loads with torch.load(weights_only=True)
         self.save_hyperparameters(
@@ -175,6 +211,7 @@ class SiameseModule(LightningModule):
                 "crop": dataclasses.asdict(self.crop),
                 "loss": dataclasses.asdict(self.loss_config),
                 "optim": dataclasses.asdict(self.optim),
+                "score": dataclasses.asdict(self.score_config),
             }
         )
         self.detector = FrozenDetector(self.detector_config)
@@ -270,14 +307,15 @@ class SiameseModule(LightningModule):
     def _evaluate(self, batch: dict[str, Any] | None, prefix: str) -> None:
         if batch is None:
             return
-        boxes, feats, _, crop_feats = self._features(batch, None)
-        queries = self.head.embed(crop_feats)
-        props = self.head.embed(torch.cat(feats)).split([len(f) for f in feats])
+        out = self.detector(batch["image"])  # evaluation splits are never cached
+        queries = self.head.embed(self.detector.crop_features(batch["crop"]))
+        props = self.head.embed(torch.cat(out.features)).split([len(f) for f in out.features])
         top1, recall = [], []
         for b, (q_emb, p_emb) in enumerate(zip(queries, props, strict=True)):
-            scores = torch.sigmoid(self.head.logits(q_emb[None], p_emb)[0])
+            similarity = torch.sigmoid(self.head.logits(q_emb[None], p_emb)[0])
+            scores = self.score_config.combine(similarity, out.objectness[b])
             hit, recalled, labels = retrieval_hits(
-                scores, boxes[b], batch["gt_box"][b], self.loss_config.iou_threshold
+                scores, out.boxes[b], batch["gt_box"][b], self.loss_config.iou_threshold
             )
             top1.append(hit)
             recall.append(recalled)
@@ -401,13 +439,21 @@ class RetrievalModel(nn.Module):
         detector: the frozen detector.
         head: the trained head.
         crop: crop preprocessing of visual crops.
+        score: how a proposal's score is made (default: the head alone).
     """
 
-    def __init__(self, detector: FrozenDetector, head: SiameseHead, crop: CropConfig) -> None:
+    def __init__(
+        self,
+        detector: FrozenDetector,
+        head: SiameseHead,
+        crop: CropConfig,
+        score: ScoreConfig | None = None,
+    ) -> None:
         super().__init__()
         self.detector = detector
         self.head = head.eval().requires_grad_(False)
         self.crop = crop
+        self.score_config = score or ScoreConfig()
 
     def prepare_crop(self, image: np.ndarray, box_xyxy: np.ndarray) -> Tensor:
         """A visual crop ``(3, s, s)`` from a frame ``(H, W, 3)`` uint8 and a box ``(4,)``."""
@@ -419,10 +465,11 @@ class RetrievalModel(nn.Module):
         return self.head.embed(self.detector.crop_features(crops))
 
     @torch.no_grad()
-    def score(self, query_emb: Tensor, prop_feats: Tensor) -> Tensor:
-        """Scores ``(Q, N)`` in ``[0, 1]`` of queries ``(Q, D)`` against one frame's proposal
-        features ``(N, C, S, S)`` (embedded once for all queries)."""
-        return torch.sigmoid(self.head.logits(query_emb, self.head.embed(prop_feats)))
+    def score(self, query_emb: Tensor, prop_feats: Tensor, objectness: Tensor) -> Tensor:
+        """Scores ``(Q, N)`` in ``[0, 1]`` of queries ``(Q, D)`` against proposals with features
+        ``(N, C, S, S)`` (embedded once for all queries) and RPN ``objectness (N,)``."""
+        similarity = torch.sigmoid(self.head.logits(query_emb, self.head.embed(prop_feats)))
+        return self.score_config.combine(similarity, objectness)
 
 
 def module_from_checkpoint(checkpoint: str | os.PathLike[str]) -> SiameseModule:
@@ -436,7 +483,7 @@ def module_from_checkpoint(checkpoint: str | os.PathLike[str]) -> SiameseModule:
     path = Path(checkpoint)
     data = _read_model_file(path)
     hp = data["hyper_parameters"]
-    module = SiameseModule(**{k: hp.get(k) for k in ("detector", "head", "crop", "loss", "optim")})
+    module = SiameseModule(**{k: hp.get(k) for k in HPARAM_SECTIONS})
     saved = data.get("egoloc", {}).get("detector_fingerprint")
     if saved is not None and saved != module.detector.fingerprint:
         raise InputError(
@@ -456,11 +503,18 @@ def load_retrieval_model(
     """Build the :class:`RetrievalModel` of a Lightning or exported checkpoint (by default
     the shipped synthetic model); errors as :func:`module_from_checkpoint`."""
     module = module_from_checkpoint(checkpoint)
-    return RetrievalModel(module.detector, module.head, module.crop).to(device).eval()
+    return (
+        RetrievalModel(module.detector, module.head, module.crop, module.score_config)
+        .to(device)
+        .eval()
+    )
 
 
 def export_checkpoint(
-    src: str | os.PathLike[str], dst: str | os.PathLike[str], detector_weights: str | None = None
+    src: str | os.PathLike[str],
+    dst: str | os.PathLike[str],
+    detector_weights: str | None = None,
+    objectness_weight: float | None = None,
 ) -> Path:
     """Write the slim, float16 form of a training checkpoint (settings + head), atomically.
 
@@ -469,16 +523,17 @@ def export_checkpoint(
         dst: the output file.
         detector_weights: replace the recorded detector ``weights`` setting (e.g. with
             ``"asset:NAME"`` for a shipped model); the fingerprint must still match.
+        objectness_weight: set the model's :class:`ScoreConfig` ``objectness_weight`` (chosen
+            after training on validation data; the head is the same).
     """
     src = Path(src)
     data = _read_model_file(src)
-    hp = {
-        k: v
-        for k, v in data["hyper_parameters"].items()
-        if k in ("detector", "head", "crop", "loss", "optim")
-    }
+    hp = {k: v for k, v in data["hyper_parameters"].items() if k in HPARAM_SECTIONS}
     if detector_weights is not None:
         hp["detector"] = {**hp["detector"], "weights": detector_weights}
+    if objectness_weight is not None:
+        score = ScoreConfig(objectness_weight)  # checked before anything is written
+        hp["score"] = dataclasses.asdict(score)
     state = {
         k: v.half() if v.is_floating_point() else v
         for k, v in data["state_dict"].items()
@@ -508,9 +563,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help='replace the detector weights setting, e.g. "asset:detector_synthetic.pt"',
     )
+    parser.add_argument(
+        "--objectness-weight",
+        type=float,
+        default=None,
+        help="set the score's weight of the RPN objectness, in [0, 1] (ScoreConfig)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
-    out = export_checkpoint(args.checkpoint, args.out, args.detector_weights)
+    out = export_checkpoint(
+        args.checkpoint, args.out, args.detector_weights, args.objectness_weight
+    )
     print(f"wrote {out} ({out.stat().st_size / 1e6:.2f} MB)")
     return 0

@@ -2,7 +2,8 @@
 
 Each frame before the clip's largest query frame is read once and run once through the frozen
 detector; its proposals are embedded once by the Siamese head and scored against the embedded
-visual crop of every query (score = sigmoid of the head's logit, in ``[0, 1]``). Per query and
+visual crop of every query (score in ``[0, 1]``: the head's similarity, weighted with the RPN
+objectness as the model's :class:`egoloc.models.module.ScoreConfig` says). Per query and
 frame the top-1 proposal's box and score are kept. A query searches only its own window
 ``[0, query_frame)``: frames at or after its query frame are not searched for it.
 
@@ -77,13 +78,13 @@ class ScoringConfig:
 
 
 def model_identity(model: RetrievalModel) -> str:
-    """A fingerprint of the model's weights, detector settings and crop settings (the part of
-    the cache key that says which model made the scores)."""
+    """A fingerprint of the model's weights and its detector, crop and score settings (the part
+    of the cache key that says which model made the scores)."""
     digest = hashlib.sha256()
     for name, tensor in sorted(model.state_dict().items()):
         digest.update(name.encode())
         digest.update(tensor.detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy())
-    return settings_hash(digest.hexdigest(), model.detector.config, model.crop)
+    return settings_hash(digest.hexdigest(), model.detector.config, model.crop, model.score_config)
 
 
 class _ClipFrames(Dataset):
@@ -342,7 +343,11 @@ def _score_batch(
     out = model.detector([im.to(q_emb, non_blocking=True) for _, im in batch])
     counts = [len(b) for b in out.boxes]
     if sum(counts):
-        per_frame = model.score(q_emb, torch.cat(out.features)).float().split(counts, 1)
+        per_frame = (
+            model.score(q_emb, torch.cat(out.features), torch.cat(out.objectness))
+            .float()
+            .split(counts, 1)
+        )
     else:
         per_frame = [None] * len(batch)
     for (frame, _), col, frame_boxes, probs in zip(

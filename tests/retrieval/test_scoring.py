@@ -25,7 +25,7 @@ from egoloc.data.frames import FrameSource
 from egoloc.data.manifest import Manifest
 from egoloc.errors import InputError
 from egoloc.models.detector import DetectorConfig, DetectorOutput, FrozenDetector
-from egoloc.models.module import CropConfig, RetrievalModel
+from egoloc.models.module import CropConfig, RetrievalModel, ScoreConfig
 from egoloc.models.siamese import HeadConfig, SiameseHead
 from egoloc.retrieval.peaks import PeakConfig
 from egoloc.retrieval.result import VQ2DResult
@@ -46,11 +46,12 @@ class CountingDetector(nn.Module):
 
     config = {"proposals": "quadrants"}
 
-    def __init__(self, fail_after: int | None = None) -> None:
+    def __init__(self, fail_after: int | None = None, objectness: torch.Tensor | None = None):
         super().__init__()
         self.seen: list[int] = []
         self.crop_calls: list[int] = []
         self.fail_after = fail_after
+        self.objectness = torch.ones(4) if objectness is None else objectness
 
     def forward(self, images: list[torch.Tensor]) -> DetectorOutput:
         if self.fail_after is not None and len(self.seen) >= self.fail_after:
@@ -62,7 +63,7 @@ class CountingDetector(nn.Module):
         ]
         return DetectorOutput(
             boxes=[QUADRANTS.clone() for _ in images],
-            objectness=[torch.ones(4) for _ in images],
+            objectness=[self.objectness.clone() for _ in images],
             features=[f[:, :, None, None] for f in feats],
         )
 
@@ -87,8 +88,14 @@ class ColourHead(nn.Module):
 class FakeModel(RetrievalModel):
     """The real :class:`RetrievalModel` around the counting detector and the colour head."""
 
-    def __init__(self, fail_after: int | None = None) -> None:
-        super().__init__(CountingDetector(fail_after), ColourHead(), CropConfig(context=2, size=16))
+    def __init__(
+        self,
+        fail_after: int | None = None,
+        objectness: torch.Tensor | None = None,
+        score: ScoreConfig | None = None,
+    ) -> None:
+        detector = CountingDetector(fail_after, objectness)
+        super().__init__(detector, ColourHead(), CropConfig(context=2, size=16), score)
 
 
 def frame_image(f: int) -> np.ndarray:
@@ -227,6 +234,23 @@ def test_default_identity_follows_the_weights(source: FrameSource, tmp_path: Pat
         changed.head.gain.fill_(9.0)
     score_clip(changed, source, "clip-1", [RED_Q], QUIET, cache_dir=work)
     assert len(changed.detector.seen) == 28
+    fused = FakeModel(score=ScoreConfig(0.5))
+    score_clip(fused, source, "clip-1", [RED_Q], QUIET, cache_dir=work)
+    assert len(fused.detector.seen) == 28
+
+
+def test_objectness_weight_reaches_the_signal(source: FrameSource) -> None:
+    objectness = torch.tensor([1e-4, 1e-4, 1e-4, 1.0])  # only the bottom-right looks an object
+    (plain,) = score_clip(FakeModel(objectness=objectness), source, "clip-1", [RED_Q], QUIET)
+    (fused,) = score_clip(
+        FakeModel(objectness=objectness, score=ScoreConfig(0.5)), source, "clip-1", [RED_Q], QUIET
+    )
+    red = (plain.frames >= 10) & (plain.frames <= 17)  # the red square is top-left there
+    original = 2 * QUADRANTS.numpy()  # boxes come back in the original frames' pixels
+    np.testing.assert_allclose(plain.boxes[red], np.tile(original[0], (red.sum(), 1)))
+    # sqrt(similarity * objectness): top-left <= 0.01, bottom-right (grey, logit -5) 0.08
+    np.testing.assert_allclose(fused.boxes[red], np.tile(original[3], (red.sum(), 1)))
+    assert np.all(fused.scores <= 1.0) and np.all(fused.scores >= 0.0)
 
 
 def test_queries_that_cannot_be_searched(source: FrameSource) -> None:
