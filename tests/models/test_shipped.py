@@ -36,6 +36,8 @@ def test_the_default_model_is_the_shipped_head_on_the_shipped_detector(model):
     # load_retrieval_model checks the detector's fingerprint against the head's record
     assert data["egoloc"]["detector_fingerprint"] == model.detector.fingerprint
     assert not model.head.training
+    # the objectness weight chosen on the validation world (egoloc/assets/README.md)
+    assert model.score_config.objectness_weight == pytest.approx(0.3)
 
 
 def test_the_shipped_model_scores_a_frame(model):
