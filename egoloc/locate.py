@@ -134,8 +134,7 @@ class LocateError(InputError):
 
 FOUND_SCORE = 0.5
 """A peak whose smoothed score is below this is not a sighting: the head's own decision
-boundary (the sigmoid of a logit trained with binary cross-entropy); a score weighted with the
-RPN objectness (:class:`egoloc.models.module.ScoreConfig`) keeps it where the two agree."""
+boundary (its scores are the sigmoid of a logit trained with binary cross-entropy)."""
 
 
 def default_pipeline() -> PipelineConfig:

@@ -4,9 +4,10 @@
 query of the batch against every candidate of the batch (each sample's top
 ``proposals_per_sample`` proposals plus its ground-truth box), labels the pairs and mines hard
 negatives (:mod:`egoloc.models.labels`), and minimises binary cross-entropy over the kept
-pairs. Validation scores all K proposals of each response-track frame and reports
-``top1_accuracy`` (the best-scored proposal has IoU >= 0.5 with the object), ``proposal_recall``
-(some proposal has) and ``ap`` (average precision of all (query, proposal) pairs).
+pairs. Validation ranks all K proposals of each response-track frame (:class:`ScoreConfig`) and
+reports ``top1_accuracy`` (the best-ranked proposal has IoU >= 0.5 with the object),
+``proposal_recall`` (some proposal has) and ``ap`` (average precision of all (query, proposal)
+pairs by rank).
 
 Checkpoints hold the head, the optimiser state and the settings, not the frozen detector's
 weights: the detector is rebuilt from its config (``"coco"``, a file, ``"asset:NAME"``) and its
@@ -117,15 +118,18 @@ class OptimConfig:
 
 @dataclass
 class ScoreConfig:
-    """How a proposal's retrieval score is made from the head and the detector (the training
-    loss never uses it: it trains the head alone).
+    """How a frame's proposals are ranked for a query (the training loss never uses it: it
+    trains the head alone).
 
-    ``score = similarity ** (1 - w) * objectness ** w``, a weighted geometric mean of the
-    head's similarity (the sigmoid of its logit) and the RPN's objectness, both in ``[0, 1]``,
-    so the score stays in ``[0, 1]`` and a proposal whose two values agree keeps that value.
+    ``rank = similarity ** (1 - w) * objectness ** w``, a weighted geometric mean of the head's
+    similarity (the sigmoid of its logit) and the RPN's objectness, both in ``[0, 1]``. The
+    best-ranked proposal is the frame's box; its similarity, not its rank, is the frame's score,
+    so scores stay the head's probabilities, comparable across frames: a signal of ranks
+    selected worse frames (``benchmarks/vq3d.py``, mean L2 2.66 m against 2.39 m on the world of
+    seed 7, 1.12 m against 0.78 m on seed 0).
 
     Args:
-        objectness_weight: ``w`` in ``[0, 1]``; 0 (the paper) scores by the head alone.
+        objectness_weight: ``w`` in ``[0, 1]``; 0 (the paper) ranks by the head alone.
     """
 
     objectness_weight: float = 0.0
@@ -137,8 +141,8 @@ class ScoreConfig:
                 "score config", "objectness_weight", "a number in [0, 1]", self.objectness_weight
             )
 
-    def combine(self, similarity: Tensor, objectness: Tensor) -> Tensor:
-        """Scores of the shape of ``similarity`` (e.g. ``(Q, N)``) from it and the proposals'
+    def rank(self, similarity: Tensor, objectness: Tensor) -> Tensor:
+        """Ranks of the shape of ``similarity`` (e.g. ``(Q, N)``) from it and the proposals'
         ``objectness`` (broadcast against it, e.g. ``(N,)``), all in ``[0, 1]``."""
         w = self.objectness_weight
         if w == 0.0:
@@ -180,7 +184,7 @@ class SiameseModule(LightningModule):
         crop: visual crop preprocessing (handed to the data module by :meth:`setup`).
         loss: labels and mining.
         optim: optimiser and schedule.
-        score: how validation and retrieval score a proposal (head and objectness).
+        score: how validation and retrieval rank a frame's proposals (head and objectness).
         init_from: a checkpoint (Lightning or exported) whose head weights start the training:
             fine-tuning on new data, with a fresh optimiser.
     """
@@ -313,7 +317,7 @@ class SiameseModule(LightningModule):
         top1, recall = [], []
         for b, (q_emb, p_emb) in enumerate(zip(queries, props, strict=True)):
             similarity = torch.sigmoid(self.head.logits(q_emb[None], p_emb)[0])
-            scores = self.score_config.combine(similarity, out.objectness[b])
+            scores = self.score_config.rank(similarity, out.objectness[b])
             hit, recalled, labels = retrieval_hits(
                 scores, out.boxes[b], batch["gt_box"][b], self.loss_config.iou_threshold
             )
@@ -439,7 +443,7 @@ class RetrievalModel(nn.Module):
         detector: the frozen detector.
         head: the trained head.
         crop: crop preprocessing of visual crops.
-        score: how a proposal's score is made (default: the head alone).
+        score: how a frame's proposals are ranked (default: by the head alone).
     """
 
     def __init__(
@@ -465,11 +469,10 @@ class RetrievalModel(nn.Module):
         return self.head.embed(self.detector.crop_features(crops))
 
     @torch.no_grad()
-    def score(self, query_emb: Tensor, prop_feats: Tensor, objectness: Tensor) -> Tensor:
-        """Scores ``(Q, N)`` in ``[0, 1]`` of queries ``(Q, D)`` against proposals with features
-        ``(N, C, S, S)`` (embedded once for all queries) and RPN ``objectness (N,)``."""
-        similarity = torch.sigmoid(self.head.logits(query_emb, self.head.embed(prop_feats)))
-        return self.score_config.combine(similarity, objectness)
+    def score(self, query_emb: Tensor, prop_feats: Tensor) -> Tensor:
+        """Similarities ``(Q, N)`` in ``[0, 1]`` of queries ``(Q, D)`` against one frame's
+        proposal features ``(N, C, S, S)`` (embedded once for all queries)."""
+        return torch.sigmoid(self.head.logits(query_emb, self.head.embed(prop_feats)))
 
 
 def module_from_checkpoint(checkpoint: str | os.PathLike[str]) -> SiameseModule:
@@ -567,7 +570,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--objectness-weight",
         type=float,
         default=None,
-        help="set the score's weight of the RPN objectness, in [0, 1] (ScoreConfig)",
+        help="set the RPN objectness' weight in ranking proposals, in [0, 1] (ScoreConfig)",
     )
 
 

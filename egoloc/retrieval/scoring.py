@@ -2,9 +2,10 @@
 
 Each frame before the clip's largest query frame is read once and run once through the frozen
 detector; its proposals are embedded once by the Siamese head and scored against the embedded
-visual crop of every query (score in ``[0, 1]``: the head's similarity, weighted with the RPN
-objectness as the model's :class:`egoloc.models.module.ScoreConfig` says). Per query and
-frame the top-1 proposal's box and score are kept. A query searches only its own window
+visual crop of every query (similarity = sigmoid of the head's logit, in ``[0, 1]``). Per query
+and frame the best-ranked proposal (by similarity, weighted with the RPN objectness as the
+model's :class:`egoloc.models.module.ScoreConfig` says) gives the frame's box, and its
+similarity the frame's score. A query searches only its own window
 ``[0, query_frame)``: frames at or after its query frame are not searched for it.
 
 Inputs that cannot be searched give a query an empty signal with a ``note`` and a counted
@@ -78,8 +79,8 @@ class ScoringConfig:
 
 
 def model_identity(model: RetrievalModel) -> str:
-    """A fingerprint of the model's weights and its detector, crop and score settings (the part
-    of the cache key that says which model made the scores)."""
+    """A fingerprint of the model's weights and its detector, crop and ranking settings (the
+    part of the cache key that says which model made the scores)."""
     digest = hashlib.sha256()
     for name, tensor in sorted(model.state_dict().items()):
         digest.update(name.encode())
@@ -330,36 +331,34 @@ def _score_batch(
     scores: np.ndarray,
     boxes: np.ndarray,
 ) -> None:
-    """Detect once per frame, embed every proposal once, score all active queries at once.
+    """Detect once per frame, embed every proposal once, score all active queries at once;
+    per query and frame keep the best-ranked proposal's box and similarity.
 
     Args:
         q_emb: ``(A, D)`` embedded visual crops of the active queries.
         active: ``(A,)`` their rows in ``scores``; ``active_qf: (A,)`` their query frames.
         batch: ``(frame, (3, H, W) image)`` pairs; ``columns``: their columns in ``scores``.
-        scores: ``(Q, N)`` top-1 scores, filled in place for the queries searching each frame.
-        boxes: ``(Q, N, 4)`` top-1 boxes, filled likewise.
+        scores: ``(Q, N)`` frame scores, filled in place for the queries searching each frame.
+        boxes: ``(Q, N, 4)`` the best-ranked boxes, filled likewise.
     """
     device = q_emb.device
     out = model.detector([im.to(q_emb, non_blocking=True) for _, im in batch])
     counts = [len(b) for b in out.boxes]
     if sum(counts):
-        per_frame = (
-            model.score(q_emb, torch.cat(out.features), torch.cat(out.objectness))
-            .float()
-            .split(counts, 1)
-        )
+        per_frame = model.score(q_emb, torch.cat(out.features)).float().split(counts, 1)
     else:
         per_frame = [None] * len(batch)
-    for (frame, _), col, frame_boxes, probs in zip(
-        batch, columns, out.boxes, per_frame, strict=True
+    for (frame, _), col, frame_boxes, objectness, similarity in zip(
+        batch, columns, out.boxes, out.objectness, per_frame, strict=True
     ):
         searching = active_qf > frame
         rows = active[searching]
-        if probs is None or probs.shape[1] == 0:  # no proposal in this frame
+        if similarity is None or similarity.shape[1] == 0:  # no proposal in this frame
             scores[rows, col] = 0.0
             continue
-        best, idx = probs[torch.as_tensor(searching, device=device)].max(1)
-        scores[rows, col] = best.cpu().numpy()
+        similarity = similarity[torch.as_tensor(searching, device=device)]
+        idx = model.score_config.rank(similarity, objectness).argmax(1)
+        scores[rows, col] = similarity.gather(1, idx[:, None])[:, 0].cpu().numpy()
         boxes[rows, col] = frame_boxes[idx].float().cpu().numpy()
 
 

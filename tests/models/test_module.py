@@ -125,7 +125,7 @@ def test_fit_resume_validate_export_load_finetune(tiny_world, tiny_configs, tmp_
     torch.testing.assert_close(model.head.state_dict(), head)
     crops = torch.rand(2, 3, 32, 32)
     props = torch.randn(7, 16, 5, 5)
-    scores = model.score(model.embed_crops(crops), props, torch.rand(7))
+    scores = model.score(model.embed_crops(crops), props)
     assert scores.shape == (2, 7) and torch.all((scores >= 0) & (scores <= 1))
 
     slim = export_checkpoint(ckpts / "last.ckpt", tmp_path / "model.pt")
@@ -145,15 +145,15 @@ def test_optim_schedule():
     assert o.factor(10) == pytest.approx(0.1) and o.factor(25) == pytest.approx(0.01)
 
 
-def test_score_is_a_weighted_geometric_mean_of_similarity_and_objectness():
+def test_rank_is_a_weighted_geometric_mean_of_similarity_and_objectness():
     similarity = torch.tensor([[0.25, 0.81, 0.5]])
     objectness = torch.tensor([1.0, 0.01, 0.5])
-    torch.testing.assert_close(ScoreConfig(0.0).combine(similarity, objectness), similarity)
+    torch.testing.assert_close(ScoreConfig(0.0).rank(similarity, objectness), similarity)
     # 0.25 ** 0.5 * 1 = 0.5; 0.81 ** 0.5 * 0.01 ** 0.5 = 0.09; agreeing values keep 0.5
     torch.testing.assert_close(
-        ScoreConfig(0.5).combine(similarity, objectness), torch.tensor([[0.5, 0.09, 0.5]])
+        ScoreConfig(0.5).rank(similarity, objectness), torch.tensor([[0.5, 0.09, 0.5]])
     )
-    torch.testing.assert_close(ScoreConfig(1.0).combine(similarity, objectness), objectness[None])
+    torch.testing.assert_close(ScoreConfig(1.0).rank(similarity, objectness), objectness[None])
     for bad in (-0.1, 1.5):
         with pytest.raises(InputError, match="objectness_weight"):
             ScoreConfig(bad)
@@ -174,11 +174,9 @@ def test_export_sets_the_objectness_weight(tiny_configs, tmp_path):
         export_checkpoint(tmp_path / "old.ckpt", tmp_path / "w.pt", None, 0.4)
     )
     assert fused.score_config == ScoreConfig(0.4)
-    crops, props, objectness = torch.rand(2, 3, 32, 32), torch.randn(5, 16, 5, 5), torch.rand(5)
-    query = fused.embed_crops(crops)
-    similarity = torch.sigmoid(fused.head.logits(query, fused.head.embed(props)))
+    similarity, objectness = torch.rand(2, 5), torch.rand(5)
     torch.testing.assert_close(
-        fused.score(query, props, objectness), similarity**0.6 * objectness**0.4
+        fused.score_config.rank(similarity, objectness), similarity**0.6 * objectness**0.4
     )
     with pytest.raises(InputError, match="objectness_weight"):
         export_checkpoint(tmp_path / "old.ckpt", tmp_path / "bad.pt", None, 2.0)

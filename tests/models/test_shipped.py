@@ -46,7 +46,7 @@ def test_the_shipped_model_scores_a_frame(model):
     crop = model.prepare_crop(frame, np.array([100.0, 80.0, 140.0, 130.0]))
     query = model.embed_crops(crop[None])
     out = model.detector([torch.from_numpy(frame).permute(2, 0, 1).float() / 255])
-    scores = model.score(query, out.features[0], out.objectness[0])
+    scores = model.score(query, out.features[0])
     k = model.detector.config.num_proposals
     assert scores.shape == (1, len(out.boxes[0])) and 0 < scores.shape[1] <= k
     assert torch.all((scores >= 0) & (scores <= 1))

@@ -248,9 +248,11 @@ def test_objectness_weight_reaches_the_signal(source: FrameSource) -> None:
     red = (plain.frames >= 10) & (plain.frames <= 17)  # the red square is top-left there
     original = 2 * QUADRANTS.numpy()  # boxes come back in the original frames' pixels
     np.testing.assert_allclose(plain.boxes[red], np.tile(original[0], (red.sum(), 1)))
-    # sqrt(similarity * objectness): top-left <= 0.01, bottom-right (grey, logit -5) 0.08
+    # ranked by sqrt(similarity * objectness): top-left <= 0.01, bottom-right 0.08; the frame's
+    # score is the chosen box's similarity (the grey quadrant: logit about -5)
     np.testing.assert_allclose(fused.boxes[red], np.tile(original[3], (red.sum(), 1)))
-    assert np.all(fused.scores <= 1.0) and np.all(fused.scores >= 0.0)
+    np.testing.assert_allclose(fused.scores[red], 1 / (1 + np.exp(5.0)), rtol=1e-3)
+    assert np.all(plain.scores[red] > 0.9)
 
 
 def test_queries_that_cannot_be_searched(source: FrameSource) -> None:
