@@ -317,13 +317,13 @@ class SiameseModule(LightningModule):
         top1, recall = [], []
         for b, (q_emb, p_emb) in enumerate(zip(queries, props, strict=True)):
             similarity = torch.sigmoid(self.head.logits(q_emb[None], p_emb)[0])
-            scores = self.score_config.rank(similarity, out.objectness[b])
+            ranks = self.score_config.rank(similarity, out.objectness[b])
             hit, recalled, labels = retrieval_hits(
-                scores, out.boxes[b], batch["gt_box"][b], self.loss_config.iou_threshold
+                ranks, out.boxes[b], batch["gt_box"][b], self.loss_config.iou_threshold
             )
             top1.append(hit)
             recall.append(recalled)
-            self._eval_scores.append(scores.detach().float().cpu())
+            self._eval_scores.append(ranks.detach().float().cpu())
             self._eval_labels.append(labels.cpu())
         n = len(top1)
         self.log(
