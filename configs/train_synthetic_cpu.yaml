@@ -54,6 +54,9 @@ model:
     num_negatives: 64
     positive_fraction: 0.25
     cross_batch_negatives: true
+  score:  # trained and validated ranking by the head alone; the shipped export sets 0.3,
+    # chosen on val2 afterwards (egoloc/assets/README.md, step 3)
+    objectness_weight: 0.0
   optim:  # AdamW: SGD at lr 0.02 did not move this small head off a constant in 300 steps
     name: adamw
     lr: 0.002

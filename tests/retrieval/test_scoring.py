@@ -239,7 +239,7 @@ def test_default_identity_follows_the_weights(source: FrameSource, tmp_path: Pat
     assert len(fused.detector.seen) == 28
 
 
-def test_objectness_weight_reaches_the_signal(source: FrameSource) -> None:
+def test_objectness_picks_the_box_and_the_score_stays_its_similarity(source: FrameSource) -> None:
     objectness = torch.tensor([1e-4, 1e-4, 1e-4, 1.0])  # only the bottom-right looks an object
     (plain,) = score_clip(FakeModel(objectness=objectness), source, "clip-1", [RED_Q], QUIET)
     (fused,) = score_clip(
