@@ -5,6 +5,10 @@
     python train.py fit --config configs/train_ego4d_paper.yaml --model.init_from head.ckpt
     python train.py validate --config configs/train_synthetic_cpu.yaml --ckpt_path best.ckpt
 
+With ``--ckpt_path`` Lightning builds the model from the settings saved in the checkpoint, over
+the command line's; to validate trained weights under other model settings (such as
+``--model.score.objectness_weight``), pass them as ``--model.init_from`` instead.
+
 Every setting is a flag or a YAML key (``python train.py fit --help``); multi-GPU and multi-node
 training are Lightning's strategies (``--trainer.devices``, ``--trainer.num_nodes``,
 ``--trainer.strategy``).
