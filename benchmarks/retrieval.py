@@ -212,6 +212,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "benchmark": "retrieval",
         "seed": args.seed,
         "checkpoint": str(args.checkpoint),
+        "objectness_weight": model.score_config.objectness_weight,
         "device": str(args.device)
         + (f" ({torch.cuda.get_device_name()})" if args.device.startswith("cuda") else ""),
         "torch_threads": args.threads,

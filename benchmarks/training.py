@@ -156,6 +156,7 @@ def main(argv: list[str] | None = None) -> int:
     result = {
         "seed": args.seed,
         "checkpoint": str(args.checkpoint),
+        "objectness_weight": module.score_config.objectness_weight,
         "machine": f"{platform.machine()} CPU, torch threads {args.threads}",
         "val_world": {"scenes": args.scenes, "frames_per_clip": args.frames, "samples": n_val},
         "proposal_recall": metrics["val/proposal_recall"],

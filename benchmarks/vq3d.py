@@ -80,6 +80,8 @@ def main(argv: list[str] | None = None) -> int:
     configs = {"default": PipelineConfig(), "paper": paper_config(depth_model is not None)}
     out: dict[str, object] = {
         "seed": args.seed,
+        "model": str(args.model),
+        "objectness_weight": model.score_config.objectness_weight,
         "world": dataclasses.asdict(settings),
         "make_world_s": make_world_s,
         "paper_depth": configs["paper"].localization.depth
