@@ -25,14 +25,25 @@ from egoloc.errors import EgolocError
 from egoloc.models.module import SiameseModule
 
 
+def _egoloc_error(error: BaseException | None) -> EgolocError | None:
+    """The :class:`EgolocError` behind ``error``: itself, or the one jsonargparse was handling
+    when it raised its own error (a config dataclass refusing a value while being built)."""
+    while error is not None and not isinstance(error, EgolocError):
+        error = error.__cause__ or error.__context__
+    return error
+
+
 def main(args: ArgsType = None) -> None:
     """Run the Lightning CLI; a bad input ends with one line, not a traceback."""
     try:
         LightningCLI(
             SiameseModule, VQ2DDataModule, args=args, save_config_kwargs={"overwrite": True}
         )
-    except EgolocError as e:
-        sys.exit(f"train.py: error: {e}")
+    except (EgolocError, ValueError) as e:
+        cause = _egoloc_error(e)
+        if cause is None:
+            raise
+        sys.exit(f"train.py: error: {cause}")
 
 
 if __name__ == "__main__":

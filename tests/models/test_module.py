@@ -74,6 +74,20 @@ def test_fit_fast_dev_run(tiny_world, tiny_configs, tmp_path):
     )
 
 
+@pytest.mark.parametrize(
+    ("flag", "message"),
+    [
+        ("--model.score.objectness_weight=1.5", "objectness_weight: expected a number in [0, 1]"),
+        ("--model.optim.name=bad", 'name: expected "sgd" or "adamw"'),
+    ],
+)
+def test_a_refused_setting_is_one_line(tiny_world, tiny_configs, tmp_path, flag, message):
+    cfg = write_config(tmp_path, tiny_world, *tiny_configs)
+    with pytest.raises(SystemExit) as exit_:
+        train_main()(["validate", "--config", str(cfg), flag])
+    assert str(exit_.value).startswith("train.py: error: ") and message in str(exit_.value)
+
+
 @pytest.mark.slow
 def test_fit_resume_validate_export_load_finetune(tiny_world, tiny_configs, tmp_path):
     main = train_main()
