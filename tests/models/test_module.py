@@ -67,6 +67,16 @@ def write_config(tmp_path: Path, world: Path, detector_cfg, head_cfg, **trainer)
     return path
 
 
+def head_checkpoint(model: SiameseModule, fingerprint: str) -> dict:
+    """A checkpoint dict of ``model``'s settings and head, recording ``fingerprint`` as the
+    detector it was trained on."""
+    return {
+        "hyper_parameters": dict(model.hparams),
+        "state_dict": {f"head.{k}": v for k, v in model.head.state_dict().items()},
+        "egoloc": {"detector_fingerprint": fingerprint},
+    }
+
+
 def test_fit_fast_dev_run(tiny_world, tiny_configs, tmp_path):
     cfg = write_config(tmp_path, tiny_world, *tiny_configs)
     train_main()(
@@ -176,11 +186,7 @@ def test_rank_is_a_weighted_geometric_mean_of_similarity_and_objectness():
 def test_export_sets_the_objectness_weight(tiny_configs, tmp_path):
     det, head = tiny_configs
     model = SiameseModule(det, head)
-    ckpt = {
-        "hyper_parameters": dict(model.hparams),
-        "state_dict": {f"head.{k}": v for k, v in model.head.state_dict().items()},
-        "egoloc": {"detector_fingerprint": model.detector.fingerprint},
-    }
+    ckpt = head_checkpoint(model, model.detector.fingerprint)
     del ckpt["hyper_parameters"]["score"]  # a checkpoint from before the setting existed
     torch.save(ckpt, tmp_path / "old.ckpt")
     assert load_retrieval_model(tmp_path / "old.ckpt").score_config == ScoreConfig(0.0)
@@ -208,11 +214,7 @@ def test_bad_checkpoints_are_refused(tiny_configs, tmp_path):
     weights = save_detector_checkpoint(tmp_path / "det.pt", ProposalNet(det))
     det_file = dataclasses.replace(det, weights=str(weights))
     model = SiameseModule(det_file, head)
-    ckpt = {
-        "hyper_parameters": dict(model.hparams),
-        "state_dict": {f"head.{k}": v for k, v in model.head.state_dict().items()},
-        "egoloc": {"detector_fingerprint": "0" * 64},
-    }
+    ckpt = head_checkpoint(model, "0" * 64)
     torch.save(ckpt, tmp_path / "mismatch.pt")
     with pytest.raises(InputError, match="another detector"):
         load_retrieval_model(tmp_path / "mismatch.pt")
