@@ -22,6 +22,16 @@ from torchvision.ops import box_iou
 
 POSITIVE, NEGATIVE, IGNORED = 1, 0, -1
 
+SIZE_GROUPS: dict[str, tuple[float, float]] = {
+    "lt16px": (0.0, 16.0),
+    "16to32px": (16.0, 32.0),
+    "ge32px": (32.0, float("inf")),
+}
+"""Object size groups of the validation metrics, by the ground-truth box's side
+``sqrt(width * height)`` in frame pixels: ``[low, high)``. Under 16 px an object covers about
+two cells of p3 (stride 8), which is where a detector's recall and the head's ranking fail
+first."""
+
 
 def label_matrix(
     boxes: list[Tensor],
@@ -149,3 +159,12 @@ def retrieval_hits(
         return False, False, torch.zeros(0, dtype=torch.bool, device=boxes.device)
     labels = box_iou(gt_box[None].to(boxes), boxes)[0] >= iou_threshold
     return bool(labels[scores.argmax()]), bool(labels.any()), labels
+
+
+def size_groups(boxes: Tensor) -> list[str]:
+    """The :data:`SIZE_GROUPS` name of each box ``(N, 4)`` x1, y1, x2, y2 (pixels)."""
+    sides = (boxes[:, 2] - boxes[:, 0]).clamp(min=0) * (boxes[:, 3] - boxes[:, 1]).clamp(min=0)
+    out = []
+    for side in sides.sqrt().tolist():
+        out.append(next(name for name, (lo, hi) in SIZE_GROUPS.items() if lo <= side < hi))
+    return out

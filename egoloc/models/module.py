@@ -7,7 +7,8 @@ negatives (:mod:`egoloc.models.labels`), and minimises binary cross-entropy over
 pairs. Validation ranks all K proposals of each response-track frame (:class:`ScoreConfig`) and
 reports ``top1_accuracy`` (the best-ranked proposal has IoU >= 0.5 with the object),
 ``proposal_recall`` (some proposal has) and ``ap`` (average precision of all (query, proposal)
-pairs by rank).
+pairs by rank), and the first two again per object size (:data:`egoloc.models.labels.SIZE_GROUPS`,
+e.g. ``top1_accuracy_lt16px``).
 
 Checkpoints hold the head, the optimiser state and the settings, not the frozen detector's
 weights: the detector is rebuilt from its config (``"coco"``, a file, ``"asset:NAME"``) and its
@@ -35,7 +36,14 @@ from torch import Tensor, nn
 from egoloc.data.vq2d import prepare_crop
 from egoloc.errors import InputError
 from egoloc.models.detector import ASSETS_DIR, DetectorConfig, FrozenDetector, read_checkpoint
-from egoloc.models.labels import average_precision, label_matrix, mined_bce, retrieval_hits
+from egoloc.models.labels import (
+    SIZE_GROUPS,
+    average_precision,
+    label_matrix,
+    mined_bce,
+    retrieval_hits,
+    size_groups,
+)
 from egoloc.models.siamese import HeadConfig, SiameseHead
 from egoloc.utils.io import atomic_path
 
@@ -227,6 +235,8 @@ class SiameseModule(LightningModule):
             log.info("head initialised from %s", init_from)
         self._eval_scores: list[Tensor] = []
         self._eval_labels: list[Tensor] = []
+        # per evaluated frame: top-1 hit, recalled, size group (index into SIZE_GROUPS)
+        self._eval_frames: list[tuple[bool, bool, int]] = []
         self._seconds_before = 0.0  # training time of earlier runs (resumed checkpoints)
         self._train_start: float | None = None
 
@@ -315,6 +325,7 @@ class SiameseModule(LightningModule):
         queries = self.head.embed(self.detector.crop_features(batch["crop"]))
         props = self.head.embed(torch.cat(out.features)).split([len(f) for f in out.features])
         top1, recall = [], []
+        groups = size_groups(batch["gt_box"])
         for b, (q_emb, p_emb) in enumerate(zip(queries, props, strict=True)):
             similarity = torch.sigmoid(self.head.logits(q_emb[None], p_emb)[0])
             ranks = self.score_config.rank(similarity, out.objectness[b])
@@ -323,6 +334,7 @@ class SiameseModule(LightningModule):
             )
             top1.append(hit)
             recall.append(recalled)
+            self._eval_frames.append((hit, recalled, list(SIZE_GROUPS).index(groups[b])))
             self._eval_scores.append(ranks.detach().float().cpu())
             self._eval_labels.append(labels.cpu())
         n = len(top1)
@@ -335,28 +347,40 @@ class SiameseModule(LightningModule):
         )
         self.log(f"{prefix}/proposal_recall", float(np.mean(recall)), batch_size=n, sync_dist=True)
 
-    def _log_ap(self, prefix: str) -> None:
+    def _log_epoch_metrics(self, prefix: str) -> None:
+        """AP over every (query, proposal) pair of the epoch, and top-1 accuracy and proposal
+        recall per object size group (``{prefix}/top1_accuracy_lt16px`` ...; a group without
+        frames is not logged), pooled over every process."""
         if not self._eval_scores:
             return
         scores = torch.cat(self._eval_scores)
         labels = torch.cat(self._eval_labels)
-        self._eval_scores, self._eval_labels = [], []
-        if self.trainer.world_size > 1:  # pool every process's pairs
+        frames = torch.tensor(self._eval_frames, dtype=torch.float32).reshape(-1, 3)
+        self._eval_scores, self._eval_labels, self._eval_frames = [], [], []
+        if self.trainer.world_size > 1:  # pool every process's pairs and frames
             scores, labels = _gather_flat(self, scores), _gather_flat(self, labels.float()).bool()
+            frames = _gather_flat(self, frames.flatten()).reshape(-1, 3)
         ap = average_precision(scores, labels)
         self.log(f"{prefix}/ap", 0.0 if np.isnan(ap) else ap, rank_zero_only=True)
+        for i, group in enumerate(SIZE_GROUPS):
+            rows = frames[frames[:, 2] == i]
+            if len(rows):
+                self.log(f"{prefix}/top1_accuracy_{group}", rows[:, 0].mean(), rank_zero_only=True)
+                self.log(
+                    f"{prefix}/proposal_recall_{group}", rows[:, 1].mean(), rank_zero_only=True
+                )
 
     def validation_step(self, batch: dict[str, Any] | None, batch_idx: int) -> None:
         self._evaluate(batch, "val")
 
     def on_validation_epoch_end(self) -> None:
-        self._log_ap("val")
+        self._log_epoch_metrics("val")
 
     def test_step(self, batch: dict[str, Any] | None, batch_idx: int) -> None:
         self._evaluate(batch, "test")
 
     def on_test_epoch_end(self) -> None:
-        self._log_ap("test")
+        self._log_epoch_metrics("test")
 
     # ------------------------------------------------------------------ optimisation
     def configure_optimizers(self) -> dict[str, Any]:

@@ -13,6 +13,7 @@ from egoloc.models.labels import (
     mined_bce,
     retrieval_hits,
     select_terms,
+    size_groups,
 )
 
 GT = torch.tensor([[0.0, 0.0, 10.0, 10.0], [100.0, 100.0, 120.0, 110.0], [0.0, 0.0, 4.0, 4.0]])
@@ -87,3 +88,16 @@ def test_retrieval_hits():
     top1, recalled, _ = retrieval_hits(torch.tensor([0.9, 0.7]), boxes, gt)
     assert top1 and recalled
     assert retrieval_hits(torch.zeros(0), torch.zeros(0, 4), gt)[:2] == (False, False)
+
+
+def test_size_groups_by_the_side_of_the_box():
+    boxes = torch.tensor(
+        [
+            [0.0, 0.0, 10.0, 20.0],  # side sqrt(200) = 14.1
+            [5.0, 5.0, 21.0, 21.0],  # 16: the lower bound is in its group
+            [0.0, 0.0, 32.0, 31.0],  # sqrt(992) = 31.5
+            [0.0, 0.0, 32.0, 32.0],  # 32
+            [3.0, 3.0, 3.0, 9.0],  # zero width: side 0
+        ]
+    )
+    assert size_groups(boxes) == ["lt16px", "16to32px", "16to32px", "ge32px", "lt16px"]

@@ -226,3 +226,23 @@ def test_bad_checkpoints_are_refused(tiny_configs, tmp_path):
         load_retrieval_model(tmp_path / "shape.pt")
     with pytest.raises(InputError, match="in_channels"):
         SiameseModule(det, dataclasses.replace(head, in_channels=8, channels=8, groups=4))
+
+
+def test_validation_reports_metrics_per_object_size(tiny_world, tiny_configs):
+    """Every tiny-world box is 22 x 18 px (side 19.9): the 16-32 px group holds every frame,
+    so its figures are the overall ones, and the empty groups are not reported."""
+    from lightning import Trainer
+
+    from egoloc.data.vq2d import VQ2DDataModule
+
+    torch.manual_seed(0)
+    module = SiameseModule(*tiny_configs)
+    dm = VQ2DDataModule(val=[str(tiny_world)], batch_size=3, cache="none")
+    trainer = Trainer(
+        accelerator="cpu", logger=False, enable_checkpointing=False, enable_progress_bar=False,
+        enable_model_summary=False,
+    )  # fmt: skip
+    metrics = trainer.validate(module, datamodule=dm, verbose=False)[0]
+    for name in ("top1_accuracy", "proposal_recall"):
+        assert metrics[f"val/{name}_16to32px"] == pytest.approx(metrics[f"val/{name}"])
+        assert f"val/{name}_lt16px" not in metrics and f"val/{name}_ge32px" not in metrics
