@@ -6,7 +6,9 @@
    trained and validated on ``SHIPPED_MODEL_SEEDS``, which are refused) and evaluates the model
    on every response-track frame: ``proposal_recall`` (some of the K proposals has IoU >= 0.5
    with the object), ``top1_accuracy`` (the best-scored proposal has), ``ap`` (all
-   query/proposal pairs).
+   query/proposal pairs); the first two per object size (``by_size``, groups of
+   ``egoloc.models.labels.SIZE_GROUPS`` with their frame counts) and again with the paper's
+   K = 1000 proposals instead of the model's (``at_paper_k``).
    Goals: recall >= 0.90, top-1 >= 0.70.
 2. Measures head-training throughput (samples/s, optimiser steps included) on those scenes'
    samples with the model's settings, once reading the feature cache and once running the
@@ -20,18 +22,22 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import platform
 import sys
 import time
+from collections import Counter
 from pathlib import Path
+from typing import Any
 
 import torch
 from lightning import Trainer
 
 from egoloc.data.synthetic.export import WorldSettings, generate_world
 from egoloc.data.vq2d import VQ2DDataModule
-from egoloc.models.detector import read_checkpoint, resolve_weights
+from egoloc.models.detector import FrozenDetector, read_checkpoint, resolve_weights
+from egoloc.models.labels import SIZE_GROUPS, size_groups
 from egoloc.models.module import (
     DEFAULT_CHECKPOINT,
     SHIPPED_MODEL_SEEDS,
@@ -42,6 +48,30 @@ from egoloc.models.siamese import HeadConfig, SiameseHead
 from egoloc.utils.io import write_json
 
 GOALS = {"proposal_recall": 0.90, "top1_accuracy": 0.70}
+PAPER_K = 1000
+
+
+def validate(module: SiameseModule, dm: VQ2DDataModule) -> dict[str, float]:
+    """The module's validation metrics on ``dm``'s validation frames."""
+    trainer = Trainer(
+        accelerator="cpu", logger=False, enable_checkpointing=False, enable_model_summary=False
+    )
+    return {
+        k: float(v) for k, v in trainer.validate(module, datamodule=dm, verbose=False)[0].items()
+    }
+
+
+def by_size(metrics: dict[str, float], counts: Counter[str]) -> dict[str, dict[str, float]]:
+    """Per size group with frames: their count, proposal recall and top-1 accuracy."""
+    return {
+        g: {
+            "samples": counts[g],
+            "proposal_recall": metrics[f"val/proposal_recall_{g}"],
+            "top1_accuracy": metrics[f"val/top1_accuracy_{g}"],
+        }
+        for g in SIZE_GROUPS
+        if counts[g]
+    }
 
 
 def throughput(module: SiameseModule, dm: VQ2DDataModule, steps: int) -> float:
@@ -67,6 +97,17 @@ def throughput(module: SiameseModule, dm: VQ2DDataModule, steps: int) -> float:
             if done > steps:
                 break
     return seen / (time.perf_counter() - start)
+
+
+def flat_items(d: dict[str, Any], prefix: str = "") -> list[tuple[str, Any]]:
+    """``(dotted key, value)`` of a nested dict, for the printed table."""
+    out = []
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out += flat_items(v, f"{prefix}{k}.")
+        else:
+            out.append((f"{prefix}{k}", v))
+    return out
 
 
 def head_costs(rois: int = 32, repeats: int = 2) -> dict[str, float]:
@@ -115,11 +156,18 @@ def main(argv: list[str] | None = None) -> int:
     module = module_from_checkpoint(args.checkpoint)
     batch = 16
     dm = VQ2DDataModule(val=[str(world)], batch_size=batch, cache="none")
-    trainer = Trainer(
-        accelerator="cpu", logger=False, enable_checkpointing=False, enable_model_summary=False
-    )
-    metrics = trainer.validate(module, datamodule=dm, verbose=False)[0]
+    metrics = validate(module, dm)
     n_val = len(dm.datasets["val"])
+    counts = Counter(
+        g for b in dm.val_dataloader() if b is not None for g in size_groups(b["gt_box"])
+    )
+    model_k = module.detector_config.num_proposals
+    frozen = module.detector
+    module.detector = FrozenDetector(
+        dataclasses.replace(module.detector_config, num_proposals=PAPER_K)
+    )
+    at_paper_k = validate(module, dm)
+    module.detector = frozen
 
     timing: dict[str, float] = {}
     for cache in ("none", "memory"):
@@ -162,6 +210,15 @@ def main(argv: list[str] | None = None) -> int:
         "proposal_recall": metrics["val/proposal_recall"],
         "top1_accuracy": metrics["val/top1_accuracy"],
         "ap": metrics["val/ap"],
+        "num_proposals": model_k,
+        "by_size": by_size(metrics, counts),
+        "at_paper_k": {
+            "num_proposals": PAPER_K,
+            "proposal_recall": at_paper_k["val/proposal_recall"],
+            "top1_accuracy": at_paper_k["val/top1_accuracy"],
+            "ap": at_paper_k["val/ap"],
+            "by_size": by_size(at_paper_k, counts),
+        },
         **timing,
         "batch_size": batch,
         "head_cost_ms_per_roi": costs,
@@ -175,8 +232,9 @@ def main(argv: list[str] | None = None) -> int:
         ),
     }
     write_json(args.json, result)
-    width = max(map(len, result))
-    for k, v in result.items():
+    rows = dict(flat_items(result))
+    width = max(map(len, rows))
+    for k, v in rows.items():
         shown = f"{v:.4g}" if isinstance(v, float) else v
         print(f"{k:<{width}}  {shown}")
     return 0 if result["goals_met"] else 1
