@@ -1,6 +1,8 @@
 """The paper's ablations on a dataset with ground truth: one table each.
 
-* ``strategy``: response-frame selection (last peak, top peak, all peaks, the true track);
+* ``strategy``: response-frame selection (last peak, top peak, all peaks) and two oracles: the
+  true track's frames with the model's box in each, and the true track with its own boxes
+  (what is left is the error of poses, depth and aggregation);
 * ``aggregation``: fusing the per-view points (last, mean, NMS, detection-score weighted) of
   the frames of a peak window (:data:`MULTI_VIEW`);
 * ``depth``: the depth source (network, SfM points, true depth, true depth with scale or
@@ -56,7 +58,8 @@ TABLES: dict[str, list[tuple[str, Variant]]] = {
         ("last peak", _peaks(strategy="last_peak")),
         ("top peak", _peaks(strategy="top_peak")),
         ("all peaks", _peaks(strategy="all_peaks")),
-        ("true track (oracle)", _peaks(strategy="gt_track")),
+        ("true frames, model's boxes (oracle)", _peaks(strategy="gt_track")),
+        ("true track with its boxes (oracle)", _peaks(strategy="gt_track_boxes")),
     ],
     "aggregation": [
         (f"{name} (peak window {_WINDOW})", _multi_view(aggregation=name))

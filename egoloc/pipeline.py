@@ -53,7 +53,7 @@ from egoloc.geometry.depth import make_depth_source
 from egoloc.geometry.registration import ReferenceRenderings
 from egoloc.geometry.sfm import ClipPoses, SfMConfig
 from egoloc.retrieval.peaks import PeakConfig
-from egoloc.retrieval.result import QueryResponse
+from egoloc.retrieval.result import QueryResponse, true_track
 from egoloc.retrieval.scoring import ScoringConfig, model_identity, score_clip
 from egoloc.utils.io import write_json
 from egoloc.vq3d import LocalizationConfig, QueryLocation, localize_query
@@ -259,8 +259,8 @@ def run_clip(
         )
         timings["retrieval"] = time.perf_counter() - t
         for q2, r in zip(queries, scored, strict=True):
-            track = np.array([b.frame_number for b in q2.response_track], dtype=np.int64)
-            responses[q2.key] = r.select(config.peaks, true_frames=track if track.size else None)
+            track, track_boxes = true_track(q2)
+            responses[q2.key] = r.select(config.peaks, true_frames=track, true_boxes=track_boxes)
         failure = poses.failure if not poses.registered else None
     except EgolocError as e:
         log.error("clip %s failed: %s", clip_uid, e)

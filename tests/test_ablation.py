@@ -13,7 +13,7 @@ def _rows(table: str) -> dict[str, PipelineConfig]:
 def test_the_tables_have_the_papers_rows():
     assert set(TABLES) == {"strategy", "aggregation", "depth", "window"}
     strategies = [c.peaks.strategy for c in _rows("strategy").values()]
-    assert strategies == ["last_peak", "top_peak", "all_peaks", "gt_track"]
+    assert strategies == ["last_peak", "top_peak", "all_peaks", "gt_track", "gt_track_boxes"]
     ratios = [c.peaks.window_ratio for c in _rows("window").values()]
     assert ratios == [0.5, 0.7, 0.8, 0.9] and len(set(ratios)) == 4
 

@@ -20,7 +20,11 @@ Selection strategies (``PeakConfig.strategy``):
 - ``all_peaks``: every peak;
 - ``peak_window``: every peak, each grown backwards and forwards over the frames whose smoothed
   score stays ``>= window_ratio x`` the peak's smoothed score;
-- ``gt_track``: the ground-truth response track (an oracle for ablations); needs the track.
+- ``gt_track``: the frames of the ground-truth response track, each with the model's box (an
+  oracle of frame selection, for ablations); needs the track;
+- ``gt_track_boxes``: the same frames with the track's own boxes (an oracle of the whole 2D
+  stage: what is left is geometry); the boxes are supplied by
+  :meth:`egoloc.retrieval.result.QueryResponse.select`.
 """
 
 from __future__ import annotations
@@ -33,7 +37,9 @@ from scipy.signal import find_peaks
 
 from egoloc.errors import InputError
 
-STRATEGIES = ("last_peak", "top_peak", "all_peaks", "peak_window", "gt_track")
+STRATEGIES = ("last_peak", "top_peak", "all_peaks", "peak_window", "gt_track", "gt_track_boxes")
+ORACLES = ("gt_track", "gt_track_boxes")
+"""The strategies that select the true response track's frames (and need the track)."""
 
 
 @dataclass(frozen=True)
@@ -181,7 +187,7 @@ def select_frames(
         strategy: one of :data:`STRATEGIES` (``None``: ``config.strategy``).
         config: peak settings (the paper's by default).
         true_track: ``(T,)`` sample indices of the ground-truth response track; needed by
-            ``gt_track`` (indices outside the signal are ignored), unused otherwise.
+            the :data:`ORACLES` (indices outside the signal are ignored), unused otherwise.
 
     Returns:
         ``(S,)`` int64 sample indices, ascending and unique (empty: no response found).
@@ -190,11 +196,11 @@ def select_frames(
     strategy = strategy or config.strategy
     if strategy not in STRATEGIES:
         raise InputError("peak config", "strategy", f"one of {', '.join(STRATEGIES)}", strategy)
-    if strategy == "gt_track":
+    if strategy in ORACLES:
         n = _check_signal(signal).size
         if true_track is None:
             raise InputError(
-                "peak config", "strategy", "a ground-truth response track for 'gt_track'", None
+                "peak config", "strategy", f"a ground-truth response track for {strategy!r}", None
             )
         track = np.unique(np.asarray(true_track, dtype=np.int64))
         return track[(track >= 0) & (track < n)]

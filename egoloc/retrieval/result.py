@@ -38,6 +38,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from egoloc.data.ego4d import VQ2DQuery
 from egoloc.errors import InputError
 from egoloc.retrieval.peaks import PeakConfig, select_frames
 from egoloc.utils.io import read_json, write_json
@@ -139,21 +140,37 @@ class QueryResponse:
         config: PeakConfig | None = None,
         strategy: str | None = None,
         true_frames: np.ndarray | None = None,
+        true_boxes: np.ndarray | None = None,
     ) -> QueryResponse:
         """A copy with :attr:`selected` chosen by a strategy from :mod:`egoloc.retrieval.peaks`.
 
-        Frames without a proposal are never selected.
+        Frames without a proposal are never selected, except by ``gt_track_boxes``, whose
+        boxes are the true ones (scored with the signal's score of their frame).
 
         Args:
             config: peak settings (the paper's by default).
             strategy: the strategy (``None``: ``config.strategy``).
-            true_frames: ``(T,)`` clip frames of the true response track (for ``gt_track``).
+            true_frames: ``(T,)`` clip frames of the true response track (for the oracles).
+            true_boxes: ``(T, 4)`` its boxes, original pixels (for ``gt_track_boxes``).
+
+        Raises:
+            InputError: ``gt_track_boxes`` without ``true_boxes`` one per true frame.
         """
         config = config or PeakConfig()
         strategy = strategy or config.strategy
         track = None if true_frames is None else self.track_indices(true_frames)
         picked = select_frames(self.scores, strategy, config, true_track=track)
-        has_box = ~np.isnan(self.boxes[picked]).any(1)
+        boxes = self.boxes
+        if strategy == "gt_track_boxes":
+            true_boxes = None if true_boxes is None else np.asarray(true_boxes, np.float64)
+            frames = np.asarray(true_frames).reshape(-1)
+            if true_boxes is None or true_boxes.shape != (frames.size, 4):
+                raise InputError(
+                    self.query_id, "true_boxes", f"({frames.size}, 4) boxes for gt_track_boxes"
+                )
+            boxes = np.full_like(self.boxes, np.nan, dtype=np.float64)
+            boxes[self.track_indices(frames)] = true_boxes[np.isin(frames, self.frames)]
+        has_box = ~np.isnan(boxes[picked]).any(1)
         if not has_box.all():
             log.debug(
                 "%s: %d selected frames without a proposal dropped",
@@ -163,7 +180,7 @@ class QueryResponse:
         selected = [
             SelectedFrame(
                 int(self.frames[i]),
-                tuple(float(v) for v in self.boxes[i]),
+                tuple(float(v) for v in boxes[i]),
                 float(self.scores[i]),
             )
             for i in picked[has_box]
@@ -286,3 +303,12 @@ class VQ2DResult:
             [QueryResponse.from_json(q, path, f"queries[{i}]") for i, q in enumerate(queries)],
             settings,
         )
+
+
+def true_track(query: VQ2DQuery) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """``(frames (T,), boxes (T, 4))`` of a query's true response track (original pixels), as
+    :meth:`QueryResponse.select` takes them; ``(None, None)`` without a track."""
+    if not query.response_track:
+        return None, None
+    frames = np.array([b.frame_number for b in query.response_track], dtype=np.int64)
+    return frames, np.stack([b.xyxy for b in query.response_track]).astype(np.float64)

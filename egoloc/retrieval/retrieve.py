@@ -16,15 +16,14 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-import numpy as np
 from tqdm.auto import tqdm
 
 from egoloc.data.ego4d import QueryKey, load_vq2d
 from egoloc.data.manifest import Manifest
 from egoloc.errors import InputError
-from egoloc.retrieval.peaks import STRATEGIES, PeakConfig
+from egoloc.retrieval.peaks import ORACLES, STRATEGIES, PeakConfig
 from egoloc.retrieval.plot import save_score_plot
-from egoloc.retrieval.result import QueryResponse, VQ2DResult
+from egoloc.retrieval.result import QueryResponse, VQ2DResult, true_track
 from egoloc.retrieval.scoring import ScoringConfig, model_identity, score_clip
 
 if TYPE_CHECKING:  # importing it would pull in Lightning
@@ -56,7 +55,8 @@ def retrieve_dataset(
         The VQ2D result, queries in the VQ2D file's order.
 
     Raises:
-        InputError: an unknown clip, or ``gt_track`` for a query without a response track.
+        InputError: an unknown clip, or an oracle strategy (``gt_track``...) for a query
+            without a response track.
     """
     peaks = peaks or PeakConfig()
     scoring = scoring or ScoringConfig()
@@ -67,11 +67,11 @@ def retrieve_dataset(
         if unknown:
             raise InputError(manifest.vq2d, "clips", "clips with valid queries", unknown)
         wanted = [c for c in wanted if c in set(clips)]
-    if peaks.strategy == "gt_track":
+    if peaks.strategy in ORACLES:
         for q in vq2d.queries:
             if q.key.clip_uid in wanted and not q.response_track:
                 raise InputError(
-                    manifest.vq2d, str(q.key), "a response track (strategy gt_track)", None
+                    manifest.vq2d, str(q.key), f"a response track (strategy {peaks.strategy})", None
                 )
     model_id = model_identity(model)
     by_key: dict[QueryKey, QueryResponse] = {}
@@ -87,14 +87,12 @@ def retrieve_dataset(
             model_id=model_id,
         )
         for q, r in zip(clip_queries, responses, strict=True):
-            track = np.array([b.frame_number for b in q.response_track], dtype=np.int64)
-            chosen = r.select(peaks, true_frames=track if track.size else None)
+            track, track_boxes = true_track(q)
+            chosen = r.select(peaks, true_frames=track, true_boxes=track_boxes)
             by_key[q.key] = chosen
             if plots_dir is not None:
                 name = f"{q.key.clip_uid}_{q.key.annotation_index}_{q.key.qset_id}.png"
-                save_score_plot(
-                    chosen, Path(plots_dir) / name, peaks, true_frames=track if track.size else None
-                )
+                save_score_plot(chosen, Path(plots_dir) / name, peaks, true_frames=track)
     ordered = [by_key[q.key] for q in vq2d.queries if q.key in by_key]
     settings = {
         "dataset": str(manifest.root),

@@ -126,6 +126,12 @@ def test_gt_track_oracle() -> None:
     )
     with pytest.raises(InputError, match="ground-truth response track"):
         select_frames(s, "gt_track")
+    # the boxes oracle selects the same frames (its boxes come from the response)
+    np.testing.assert_array_equal(
+        select_frames(s, "gt_track_boxes", true_track=np.array([12, 10, 11])), [10, 11, 12]
+    )
+    with pytest.raises(InputError, match="response track for 'gt_track_boxes'"):
+        select_frames(s, "gt_track_boxes")
 
 
 def test_empty_signal_selects_nothing() -> None:

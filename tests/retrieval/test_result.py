@@ -34,6 +34,30 @@ def test_gt_track_maps_frame_numbers(two_sightings: QueryResponse) -> None:
     np.testing.assert_array_equal(r.track_indices(np.array([10, 129, 130])), [0, 119])
 
 
+def test_gt_track_boxes_selects_the_true_boxes(two_sightings: QueryResponse) -> None:
+    r = two_sightings
+    boxes = r.boxes.copy()
+    boxes[r.frames == 61] = np.nan  # no proposal there: the true box still counts
+    r = QueryResponse(r.clip_uid, 2, "3", 130, r.frames, r.scores, boxes)
+    frames = np.array([131, 3, 60, 61, 125])
+    true = np.array([[0, 0, 1, 1], [1, 1, 2, 2], [60, 60, 70, 70], [61, 62, 71, 72], [5, 6, 7, 8]])
+    oracle = r.select(strategy="gt_track_boxes", true_frames=frames, true_boxes=true)
+    assert oracle.strategy == "gt_track_boxes"
+    assert oracle.selected == [
+        SelectedFrame(60, (60.0, 60.0, 70.0, 70.0), pytest.approx(0.02)),
+        SelectedFrame(61, (61.0, 62.0, 71.0, 72.0), pytest.approx(0.02)),
+        SelectedFrame(125, (5.0, 6.0, 7.0, 8.0), pytest.approx(0.02)),
+    ]
+    # the model's boxes for the same frames, without the frame that has none
+    assert [s.frame for s in r.select(strategy="gt_track", true_frames=frames).selected] == [
+        60, 125,
+    ]  # fmt: skip
+    with pytest.raises(InputError, match="true_boxes"):
+        r.select(strategy="gt_track_boxes", true_frames=frames, true_boxes=true[:2])
+    with pytest.raises(InputError, match="true_boxes"):
+        r.select(strategy="gt_track_boxes", true_frames=frames)
+
+
 def test_frames_without_proposals_are_never_selected(two_sightings: QueryResponse) -> None:
     r = two_sightings
     boxes = r.boxes.copy()

@@ -370,9 +370,10 @@ def test_retrieve_dataset(source: FrameSource, tmp_path: Path) -> None:
 
 def test_retrieve_dataset_refusals(source: FrameSource, tmp_path: Path) -> None:
     manifest = write_dataset(tmp_path / "data", source, [RED_Q, GREEN_Q])
-    oracle = PeakConfig(strategy="gt_track")
-    with pytest.raises(InputError, match="a response track"):
-        retrieve_dataset(manifest, FakeModel(), tmp_path / "w", oracle, QUIET)
+    for strategy in ("gt_track", "gt_track_boxes"):
+        oracle = PeakConfig(strategy=strategy)
+        with pytest.raises(InputError, match=f"a response track \\(strategy {strategy}\\)"):
+            retrieve_dataset(manifest, FakeModel(), tmp_path / "w", oracle, QUIET)
     with pytest.raises(InputError, match="clips with valid queries"):
         retrieve_dataset(manifest, FakeModel(), tmp_path / "w", clips=["clip-9"])
 
