@@ -147,6 +147,15 @@ def scale_box(box_xyxy: ArrayLike, factor: float) -> np.ndarray:
     return np.concatenate([centre - half, centre + half])
 
 
+def widen_box(box_xyxy: ArrayLike, side: float) -> np.ndarray:
+    """A box widened about its centre to at least ``side`` pixels in each direction:
+    ``(4,)`` -> ``(4,)`` (sides already longer are kept)."""
+    box = _check_box(box_xyxy)
+    centre = (box[:2] + box[2:]) / 2.0
+    half = np.maximum(np.abs(box[2:] - box[:2]), side) / 2.0
+    return np.concatenate([centre - half, centre + half])
+
+
 def box_pixel_mask(box_xyxy: ArrayLike, shape: tuple[int, int], shrink: float = 1.0) -> np.ndarray:
     """The pixels of an image whose centres lie inside the (shrunk) box.
 
@@ -229,7 +238,9 @@ class SfMPointsDepth:
 
     A small or textureless object may hold fewer than ``min_points`` points: the box is then
     enlarged about its centre by each factor of ``grow`` in turn (the surface the object rests
-    on is at nearly its depth) until enough points fall inside; ``support`` says how many.
+    on is at nearly its depth) until enough points fall inside; ``support`` says how many. An
+    enlarged box is at least ``min_window`` of the frame's longer side wide and tall: tripling a
+    box of a few pixels still holds no point.
 
     Args:
         clip_poses: the clip's SfM result.
@@ -237,6 +248,7 @@ class SfMPointsDepth:
         shrink: part of the box the points must fall in (see :func:`shrink_box`).
         grow: enlargement factors tried in order when the box holds too few points (``()``:
             none).
+        min_window: smallest side of an enlarged box, a fraction of the frame's longer side.
     """
 
     name = "sfm"
@@ -247,11 +259,13 @@ class SfMPointsDepth:
         min_points: int = 3,
         shrink: float = 1.0,
         grow: tuple[float, ...] = (2.0, 3.0),
+        min_window: float = 0.1,
     ):
         self.clip_poses = clip_poses
         self.min_points = int(min_points)
         self.shrink = float(shrink)
         self.grow = tuple(float(g) for g in grow)
+        self.min_window = float(min_window)
 
     def object_depth(
         self, frame_number: int, box_xyxy: ArrayLike, image: np.ndarray | None = None
@@ -261,10 +275,14 @@ class SfMPointsDepth:
         pixels, z = _point_depths(self.clip_poses, frame_number)
         if len(z) == 0:
             return None
+        camera = self.clip_poses.camera
         if image is not None:
-            pixels = _scale_pixels(pixels, self.clip_poses.camera, image.shape[:2])
+            pixels = _scale_pixels(pixels, camera, image.shape[:2])
+        longer = max(image.shape[:2]) if image is not None else max(camera.width, camera.height)
         for factor in (1.0, *self.grow):
             x1, y1, x2, y2 = scale_box(box, factor)
+            if factor > 1.0:
+                x1, y1, x2, y2 = widen_box((x1, y1, x2, y2), self.min_window * longer)
             inside = (
                 (pixels[:, 0] >= x1)
                 & (pixels[:, 0] <= x2)
@@ -441,7 +459,7 @@ def make_depth_source(name: str, **ctx: Any) -> DepthSource:
     Names and their settings (others in ``ctx`` are ignored, so one context serves all):
 
     * ``"sfm"``: ``clip_poses`` (required), ``min_points`` (3), ``shrink`` (1.0), ``grow``
-      (``(2.0, 3.0)``).
+      (``(2.0, 3.0)``), ``min_window`` (0.1).
     * ``"network"``: ``model`` (a loaded network) or ``weights`` (a checkpoint path; default
       :func:`egoloc.models.depth_net.default_weights_path` of ``arch``) with ``arch``
       (``"dpt_small"``), ``device`` (``"cpu"``) and ``max_depth``; ``shrink`` (0.5),
@@ -468,6 +486,7 @@ def make_depth_source(name: str, **ctx: Any) -> DepthSource:
             min_points=int(ctx.get("min_points", 3)),
             shrink=float(ctx.get("shrink", 1.0)),
             grow=tuple(ctx.get("grow", (2.0, 3.0))),
+            min_window=float(ctx.get("min_window", 0.1)),
         )
     if name == "network":
         model = ctx.get("model")

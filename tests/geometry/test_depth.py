@@ -20,6 +20,7 @@ from egoloc.geometry.depth import (
     estimate_scale,
     make_depth_source,
     shrink_box,
+    widen_box,
 )
 from egoloc.geometry.pose import look_at, transform_points
 
@@ -112,6 +113,29 @@ def test_sfm_depth_grows_a_box_that_holds_too_few_points():
     # three points needed: x2 is not enough, x8 -> (10, 0, 90, 80) holds all three
     est = SfMPointsDepth(clip, min_points=3, grow=(2.0, 8.0)).object_depth(3, box)
     assert est.depth == pytest.approx(3.0) and est.support == 3
+
+
+def test_sfm_depth_widens_a_tiny_box_to_the_minimum_window():
+    # the camera is 100x80: min_window 0.1 is a 10 px window; points at (50, 40) z=2,
+    # (60, 40) z=3 and (80, 40) z=10
+    points_cam = np.array([[0.0, 0.0, 2.0], [0.3, 0.0, 3.0], [3.0, 0.0, 10.0]])
+    clip = clip_with_points(points_cam, POSE)
+    box = [54.0, 39.0, 56.0, 41.0]  # 2 px about (55, 40): x2 and x3 (6 px) hold no point
+    assert SfMPointsDepth(clip, min_points=2, min_window=0.0).object_depth(3, box) is None
+    # x2 widened to 10 px -> (50, 35, 60, 45): the two nearest points on its border
+    est = SfMPointsDepth(clip, min_points=2).object_depth(3, box)
+    assert est.depth == pytest.approx(2.5) and est.support == 2
+    # the box itself is never widened: one point at its centre is enough for min_points=1
+    clip = clip_with_points(
+        np.array([[0.2, 0.0, 4.0], [0.0, 0.0, 2.0]]), POSE
+    )  # (55, 40), (50, 40)
+    est = SfMPointsDepth(clip, min_points=1).object_depth(3, box)
+    assert est.depth == pytest.approx(4.0) and est.support == 1
+
+
+def test_widen_box():
+    np.testing.assert_allclose(widen_box([0, 0, 4, 30], 10), [-3, 0, 7, 30])
+    np.testing.assert_allclose(widen_box([5, 5, 25, 25], 10), [5, 5, 25, 25])
 
 
 def test_sfm_depth_rescales_observations_to_the_image_size():
