@@ -62,6 +62,9 @@ WORLD = WorldSettings(
 )
 """The default world: three rooms of one 150-frame clip, 6 queries a clip (at least 4 are needed
 for the speed run), no reference renderings (they play no part here)."""
+MEASURED = tuple(s for s in STRATEGIES if s != "gt_track_boxes")
+"""The strategies whose selection precision is measured (the boxes oracle selects the true
+boxes: 1 by construction)."""
 
 
 def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
@@ -85,9 +88,9 @@ def selection_figures(
 ) -> dict[str, Any]:
     """Score every clip once; per strategy, count selected frames that hold the object."""
     model_id = model_identity(model)
-    hits = dict.fromkeys(STRATEGIES, 0)
-    selected = dict.fromkeys(STRATEGIES, 0)
-    answered = dict.fromkeys(STRATEGIES, 0)
+    hits = dict.fromkeys(MEASURED, 0)
+    selected = dict.fromkeys(MEASURED, 0)
+    answered = dict.fromkeys(MEASURED, 0)
     clips = sorted({q.key.clip_uid for q in queries})
     for clip in tqdm(clips, desc="retrieval benchmark", unit="clip"):
         clip_queries = [q for q in queries if q.key.clip_uid == clip]
@@ -98,7 +101,7 @@ def selection_figures(
         for q, r in zip(clip_queries, responses, strict=True):
             column = query_object(manifest, q.key) - 1
             track = np.array([b.frame_number for b in q.response_track], dtype=np.int64)
-            for strategy in STRATEGIES:
+            for strategy in MEASURED:
                 picked = r.select(PeakConfig(strategy=strategy), true_frames=track).selected
                 selected[strategy] += len(picked)
                 answered[strategy] += bool(picked)
@@ -109,7 +112,7 @@ def selection_figures(
                         hits[strategy] += bool(iou.item() >= IOU)
     return {
         "selected_precision": {
-            s: (hits[s] / selected[s] if selected[s] else None) for s in STRATEGIES
+            s: (hits[s] / selected[s] if selected[s] else None) for s in MEASURED
         },
         "selected_frames": selected,
         "queries_with_selection": answered,

@@ -29,8 +29,8 @@ SIZE_GROUPS: dict[str, tuple[float, float]] = {
 }
 """Object size groups of the validation metrics, by the ground-truth box's side
 ``sqrt(width * height)`` in frame pixels: ``[low, high)``. Under 16 px an object covers about
-two cells of p3 (stride 8), which is where a detector's recall and the head's ranking fail
-first."""
+two cells of p3 (stride 8) when the detector keeps the frame's scale, which is where its recall
+and the head's ranking fail first."""
 
 
 def label_matrix(
