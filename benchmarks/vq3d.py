@@ -1,5 +1,7 @@
 """VQ3D end to end on a synthetic world made from a seed: the official metrics of the default
-configuration and of one faithful to the paper, and the time per clip of each stage.
+configuration and of one faithful to the paper, and the time per clip of each stage; then the
+default given the true response track and its boxes (``true_2d``, an oracle of the 2D stage:
+what poses, depth and aggregation reach on their own).
 
     python benchmarks/vq3d.py --seed 0 --json vq3d.json [--depth-weights FILE]
 
@@ -77,7 +79,14 @@ def main(argv: list[str] | None = None) -> int:
         from egoloc.models.depth_net import load_depth_model
 
         depth_model = load_depth_model(args.depth_weights)
-    configs = {"default": PipelineConfig(), "paper": paper_config(depth_model is not None)}
+    default = PipelineConfig()
+    configs = {
+        "default": default,
+        "paper": paper_config(depth_model is not None),
+        "true_2d": dataclasses.replace(
+            default, peaks=dataclasses.replace(default.peaks, strategy="gt_track_boxes")
+        ),
+    }
     out: dict[str, object] = {
         "seed": args.seed,
         "model": str(args.model),
