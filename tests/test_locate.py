@@ -508,9 +508,10 @@ def test_an_object_never_seen_is_not_found(synthetic_case):
 @pytest.mark.xfail(
     strict=True,
     reason="the shipped synthetic model is below issue 4's retrieval goals (top-1 0.50 on "
-    "held-out scenes): the RPN proposes this walk's object (13 x 16 px) in 3 of its 19 track "
-    "frames and the head scores it 0.19-0.43 there, so no frame scores a sighting (best 0.42); "
-    "strict, so a model that passes turns this into a failure to remove the mark",
+    "held-out scenes, 0.30 on objects under 16 px): the RPN proposes this walk's object "
+    "(13 x 16 px) in 3 of its 19 track frames and the head scores it 0.19-0.43 there, so no "
+    "frame scores a sighting (best 0.42); strict, so a model that passes turns this into a "
+    "failure to remove the mark",
 )
 def test_the_shipped_model_finds_the_object_of_a_synthetic_video(synthetic_case, capsys):
     """With the shipped synthetic model the answer is compared with the truth up to the
