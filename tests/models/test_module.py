@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib.util
+import warnings
 from pathlib import Path
 
 import pytest
@@ -246,3 +247,34 @@ def test_validation_reports_metrics_per_object_size(tiny_world, tiny_configs):
     for name in ("top1_accuracy", "proposal_recall"):
         assert metrics[f"val/{name}_16to32px"] == pytest.approx(metrics[f"val/{name}"])
         assert f"val/{name}_lt16px" not in metrics and f"val/{name}_ge32px" not in metrics
+
+
+def test_each_evaluated_frame_is_counted_in_its_own_size_group(tiny_world, tiny_configs):
+    """Three frames whose boxes fall in three groups: each frame's hit, recall and group are
+    recorded side by side (what the per-size figures are computed from)."""
+    from egoloc.data.vq2d import VQ2DDataModule
+    from egoloc.models.labels import SIZE_GROUPS, retrieval_hits
+
+    torch.manual_seed(0)
+    module = SiameseModule(*tiny_configs)
+    dm = VQ2DDataModule(val=[str(tiny_world)], batch_size=3, cache="none")
+    dm.setup("validate")
+    dm.attach(module.crop.context, module.crop.size)
+    batch = next(iter(dm.val_dataloader()))
+    batch["gt_box"] = torch.tensor([[40.0, 20, 62, 38], [0, 0, 100, 80], [10, 10, 20, 20]])
+    with warnings.catch_warnings():  # self.log outside a Trainer only warns
+        warnings.simplefilter("ignore")
+        module._evaluate(batch, "val")
+    out = module.detector(batch["image"])
+    queries = module.head.embed(module.detector.crop_features(batch["crop"]))
+    expected = []
+    for b, group in enumerate(("16to32px", "ge32px", "lt16px")):
+        with torch.no_grad():
+            sim = torch.sigmoid(
+                module.head.logits(queries[b : b + 1], module.head.embed(out.features[b]))
+            )[0]
+        hit, recalled, _ = retrieval_hits(
+            module.score_config.rank(sim, out.objectness[b]), out.boxes[b], batch["gt_box"][b]
+        )
+        expected.append((hit, recalled, list(SIZE_GROUPS).index(group)))
+    assert module._eval_frames == expected
