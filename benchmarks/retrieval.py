@@ -50,6 +50,7 @@ from egoloc.models.module import (
     load_retrieval_model,
 )
 from egoloc.retrieval.peaks import STRATEGIES, PeakConfig
+from egoloc.retrieval.result import true_track
 from egoloc.retrieval.scoring import ScoringConfig, model_identity, score_clip
 from egoloc.utils.io import write_json
 
@@ -100,7 +101,7 @@ def selection_figures(
         )
         for q, r in zip(clip_queries, responses, strict=True):
             column = query_object(manifest, q.key) - 1
-            track = np.array([b.frame_number for b in q.response_track], dtype=np.int64)
+            track, _ = true_track(q)
             for strategy in MEASURED:
                 picked = r.select(PeakConfig(strategy=strategy), true_frames=track).selected
                 selected[strategy] += len(picked)

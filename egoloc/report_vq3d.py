@@ -18,6 +18,7 @@ import numpy as np
 from egoloc.pipeline import ClipResult, Dataset, PipelineConfig
 from egoloc.report import save_figure, topdown_figure
 from egoloc.retrieval.plot import score_figure
+from egoloc.retrieval.result import true_track
 from egoloc.utils.io import atomic_write
 
 log = logging.getLogger("egoloc.report")
@@ -126,11 +127,7 @@ def _query_figures(fig_dir, key, response, location, result, gt, config, dataset
     """Add the score signal and the top-down map of one query to the report."""
     name = f"{key.clip_uid[:8]}_{key.annotation_index}_{key.qset_id}"
     q2 = dataset.vq2d.by_key.get(key)
-    track = (
-        np.array([b.frame_number for b in q2.response_track], dtype=np.int64)
-        if q2 is not None and q2.response_track
-        else None
-    )
+    track = true_track(q2)[0] if q2 is not None else None
     images = [f"report/{name}_signal.png"]
     save_figure(score_figure(response, config.peaks, track), fig_dir / f"{name}_signal.png")
     poses = result.poses

@@ -169,7 +169,7 @@ class QueryResponse:
                     self.query_id, "true_boxes", f"({frames.size}, 4) boxes for gt_track_boxes"
                 )
             boxes = np.full_like(self.boxes, np.nan, dtype=np.float64)
-            boxes[self.track_indices(frames)] = true_boxes[np.isin(frames, self.frames)]
+            boxes[track] = true_boxes[np.isin(frames, self.frames)]
         has_box = ~np.isnan(boxes[picked]).any(1)
         if not has_box.all():
             log.debug(
