@@ -27,7 +27,6 @@ import logging
 import platform
 import sys
 import time
-from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -37,7 +36,7 @@ from lightning import Trainer
 from egoloc.data.synthetic.export import WorldSettings, generate_world
 from egoloc.data.vq2d import VQ2DDataModule
 from egoloc.models.detector import FrozenDetector, read_checkpoint, resolve_weights
-from egoloc.models.labels import SIZE_GROUPS, size_groups
+from egoloc.models.labels import SIZE_GROUPS
 from egoloc.models.module import (
     DEFAULT_CHECKPOINT,
     SHIPPED_MODEL_SEEDS,
@@ -61,16 +60,16 @@ def validate(module: SiameseModule, dm: VQ2DDataModule) -> dict[str, float]:
     }
 
 
-def by_size(metrics: dict[str, float], counts: Counter[str]) -> dict[str, dict[str, float]]:
+def by_size(metrics: dict[str, float]) -> dict[str, dict[str, float]]:
     """Per size group with frames: their count, proposal recall and top-1 accuracy."""
     return {
         g: {
-            "samples": counts[g],
+            "samples": int(metrics[f"val/frames_{g}"]),
             "proposal_recall": metrics[f"val/proposal_recall_{g}"],
             "top1_accuracy": metrics[f"val/top1_accuracy_{g}"],
         }
         for g in SIZE_GROUPS
-        if counts[g]
+        if f"val/frames_{g}" in metrics
     }
 
 
@@ -158,9 +157,6 @@ def main(argv: list[str] | None = None) -> int:
     dm = VQ2DDataModule(val=[str(world)], batch_size=batch, cache="none")
     metrics = validate(module, dm)
     n_val = len(dm.datasets["val"])
-    counts = Counter(
-        g for b in dm.val_dataloader() if b is not None for g in size_groups(b["gt_box"])
-    )
     model_k = module.detector_config.num_proposals
     frozen = module.detector
     module.detector = FrozenDetector(
@@ -211,13 +207,13 @@ def main(argv: list[str] | None = None) -> int:
         "top1_accuracy": metrics["val/top1_accuracy"],
         "ap": metrics["val/ap"],
         "num_proposals": model_k,
-        "by_size": by_size(metrics, counts),
+        "by_size": by_size(metrics),
         "at_paper_k": {
             "num_proposals": PAPER_K,
             "proposal_recall": at_paper_k["val/proposal_recall"],
             "top1_accuracy": at_paper_k["val/top1_accuracy"],
             "ap": at_paper_k["val/ap"],
-            "by_size": by_size(at_paper_k, counts),
+            "by_size": by_size(at_paper_k),
         },
         **timing,
         "batch_size": batch,

@@ -8,7 +8,7 @@ pairs. Validation ranks all K proposals of each response-track frame (:class:`Sc
 reports ``top1_accuracy`` (the best-ranked proposal has IoU >= 0.5 with the object),
 ``proposal_recall`` (some proposal has) and ``ap`` (average precision of all (query, proposal)
 pairs by rank), and the first two again per object size (:data:`egoloc.models.labels.SIZE_GROUPS`,
-e.g. ``top1_accuracy_lt16px``).
+e.g. ``top1_accuracy_lt16px``, with the group's frame count ``frames_lt16px``).
 
 Checkpoints hold the head, the optimiser state and the settings, not the frozen detector's
 weights: the detector is rebuilt from its config (``"coco"``, a file, ``"asset:NAME"``) and its
@@ -348,9 +348,10 @@ class SiameseModule(LightningModule):
         self.log(f"{prefix}/proposal_recall", float(np.mean(recall)), batch_size=n, sync_dist=True)
 
     def _log_epoch_metrics(self, prefix: str) -> None:
-        """AP over every (query, proposal) pair of the epoch, and top-1 accuracy and proposal
-        recall per object size group (``{prefix}/top1_accuracy_lt16px`` ...; a group without
-        frames is not logged), pooled over every process."""
+        """AP over every (query, proposal) pair of the epoch, and per object size group its
+        frame count, top-1 accuracy and proposal recall (``{prefix}/frames_lt16px``,
+        ``{prefix}/top1_accuracy_lt16px`` ...; a group without frames is not logged), pooled
+        over every process."""
         if not self._eval_scores:
             return
         scores = torch.cat(self._eval_scores)
@@ -365,6 +366,7 @@ class SiameseModule(LightningModule):
         for i, group in enumerate(SIZE_GROUPS):
             rows = frames[frames[:, 2] == i]
             if len(rows):
+                self.log(f"{prefix}/frames_{group}", float(len(rows)), rank_zero_only=True)
                 self.log(f"{prefix}/top1_accuracy_{group}", rows[:, 0].mean(), rank_zero_only=True)
                 self.log(
                     f"{prefix}/proposal_recall_{group}", rows[:, 1].mean(), rank_zero_only=True

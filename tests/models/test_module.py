@@ -244,6 +244,8 @@ def test_validation_reports_metrics_per_object_size(tiny_world, tiny_configs):
         enable_model_summary=False,
     )  # fmt: skip
     metrics = trainer.validate(module, datamodule=dm, verbose=False)[0]
+    assert metrics["val/frames_16to32px"] == len(dm.datasets["val"])
+    assert "val/frames_lt16px" not in metrics and "val/frames_ge32px" not in metrics
     for name in ("top1_accuracy", "proposal_recall"):
         assert metrics[f"val/{name}_16to32px"] == pytest.approx(metrics[f"val/{name}"])
         assert f"val/{name}_lt16px" not in metrics and f"val/{name}_ge32px" not in metrics
