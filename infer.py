@@ -26,7 +26,8 @@ from typing import Any
 from tqdm.auto import tqdm
 
 from egoloc.cli import setup_logging
-from egoloc.data.ego4d import fill_vq3d_template
+from egoloc.data.ego4d.predictions import Prediction, fill_vq3d_template
+from egoloc.data.ego4d.records import QueryKey
 from egoloc.data.manifest import Manifest
 from egoloc.errors import EgolocError, InputError
 from egoloc.evaluation import evaluate
@@ -34,20 +35,19 @@ from egoloc.pipeline import (
     ClipResult,
     Dataset,
     PipelineConfig,
+    clip_outcomes,
     config_to_json,
-    merge_shards,
     predictions_for,
     run_dataset,
-    save_shard,
-    shard,
-    shard_path,
 )
+from egoloc.stages.models import load_models, needs_depth_network
+from egoloc.stages.shards import merge_shards, save_shard, shard, shard_path
 
 log = logging.getLogger("egoloc.infer")
 
 DEFAULT_OUT = Path("outputs/default")
 # the embedded default's world: small enough for a 2-core machine in a few minutes
-DEFAULT_WORLD = {
+DEFAULT_WORLD: dict[str, Any] = {
     "scenes": 2,
     "clips_per_scene": 1,
     "frames": 120,
@@ -60,7 +60,8 @@ DEFAULT_WORLD = {
 
 def default_world(out: Path, seed: int) -> Path:
     """Make (once) the embedded default's synthetic world under ``out/world``."""
-    from egoloc.data.synthetic.export import WorldSettings, generate_world
+    from egoloc.data.synthetic.export import generate_world
+    from egoloc.data.synthetic.settings import WorldSettings
 
     folder = out / "world"
     if (folder / "manifest.json").is_file():
@@ -123,13 +124,13 @@ def main(
     dataset = Dataset.from_manifest(manifest, vq3d)
     settings = {"pipeline": config_to_json(pipeline), "model": str(model), "vq3d": str(vq3d)}
     if not merge:
-        results = _infer_shard(
+        results, predictions = _infer_shard(
             dataset, out, model, pipeline, num_shards, shard_index, device, depth_weights, settings
         )
-        if num_shards == 1:
-            summary = _merge(dataset, out, num_shards)
+        if num_shards == 1:  # the predictions as they are, not read back from the shard file
+            summary = _summary(dataset, out, num_shards, predictions, clip_outcomes(results), [])
             if report:
-                from egoloc.report_vq3d import write_report
+                from egoloc.report.vq3d import write_report
 
                 table = summary.get("metrics_table")
                 summary["report"] = str(write_report(out, dataset, results, pipeline, table))
@@ -155,37 +156,47 @@ def _infer_shard(
     device: str,
     depth_weights: Path | None,
     settings: dict[str, Any],
-) -> list[ClipResult]:
-    from egoloc.models.module import load_retrieval_model
-
+) -> tuple[list[ClipResult], dict[QueryKey, Prediction]]:
+    """Run one shard's clips and write its shard file; its clip results and predictions."""
     clips = shard(dataset.clips(), num_shards, shard_index)
-    model = load_retrieval_model(model_path, device=device)
-    depth_model = None
-    if "network" in config.localization.depth and config.localization.method == "backproject":
-        from egoloc.models.depth_net import load_depth_model
-
-        depth_model = load_depth_model(depth_weights, device=device)
+    models = load_models(
+        model_path,
+        depth=needs_depth_network(config.localization),
+        depth_weights=depth_weights,
+        depth_settings=config.localization.depth_settings,
+        device=device,
+    )
     log.info("shard %d of %d: %d clips", shard_index, num_shards, len(clips))
     results = run_dataset(
         dataset,
-        model,
+        models,
         out / "work",
         config,
         clips=clips,
-        depth_model=depth_model,
         progress=lambda c: tqdm(c, desc="clips", unit="clip"),
     )
+    predictions = predictions_for(dataset, results)
     save_shard(
-        shard_path(out, num_shards, shard_index),
-        predictions_for(dataset, results),
-        results,
-        settings,
+        shard_path(out, num_shards, shard_index), predictions, clip_outcomes(results), settings
     )
-    return results
+    return results, predictions
 
 
 def _merge(dataset: Dataset, out: Path, num_shards: int) -> dict[str, Any]:
-    predictions, clips, missing = merge_shards(out, num_shards)
+    """Gather the shards' files into the submission."""
+    return _summary(dataset, out, num_shards, *merge_shards(out, num_shards))
+
+
+def _summary(
+    dataset: Dataset,
+    out: Path,
+    num_shards: int,
+    predictions: dict[QueryKey, Prediction],
+    clips: dict[str, dict[str, Any]],
+    missing: list[int],
+) -> dict[str, Any]:
+    """Write the submission (``predictions.json``, or ``predictions.partial.json`` while shards
+    are ``missing``) and the metrics when the answered file has ground truth; the summary."""
     complete = not missing
     target = out / ("predictions.json" if complete else "predictions.partial.json")
     fill_vq3d_template(dataset.vq3d, predictions, target)

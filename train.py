@@ -20,8 +20,8 @@ import sys
 
 from lightning.pytorch.cli import ArgsType, LightningCLI
 
-from egoloc.data.vq2d import VQ2DDataModule
 from egoloc.errors import EgolocError
+from egoloc.models.datamodule import VQ2DDataModule
 from egoloc.models.module import SiameseModule
 
 

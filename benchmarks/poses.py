@@ -35,12 +35,17 @@ from typing import Any
 import numpy as np
 
 from egoloc.cli import setup_logging
-from egoloc.data.ego4d import load_intrinsics
+from egoloc.data.ego4d.intrinsics import load_intrinsics
+from egoloc.data.ego4d.renderings import load_renderings
 from egoloc.data.synthetic.cli import add_world_arguments, world_settings
-from egoloc.data.synthetic.export import WorldSettings, generate_world
+from egoloc.data.synthetic.export import generate_world
+from egoloc.data.synthetic.settings import WorldSettings
 from egoloc.data.synthetic.truth import ClipTruth, load_clip_truth, load_world
-from egoloc.geometry.clip_poses import ClipPoses, ReferenceRenderings, SfMConfig, pose_clip
+from egoloc.geometry.clip_poses import pose_clip
 from egoloc.geometry.pose import rotation_angle_deg
+from egoloc.geometry.registration import ReferenceRenderings
+from egoloc.geometry.sfm.config import SfMConfig
+from egoloc.geometry.sfm.record import ClipPoses
 from egoloc.pipeline import clip_frames
 from egoloc.utils.io import write_json
 
@@ -112,6 +117,7 @@ def run(args: argparse.Namespace, work: Path) -> dict[str, Any]:
     settings = world_settings(args)
     width, height = settings.width, settings.height
     manifest = generate_world(work / f"world-seed{args.seed}", args.seed, settings)
+    assert manifest.intrinsics is not None  # a synthetic world writes its intrinsics
     conf = SfMConfig(
         mapper=args.mapper,
         max_num_features=args.max_features,
@@ -127,7 +133,7 @@ def run(args: argparse.Namespace, work: Path) -> dict[str, Any]:
         r = manifest.renderings[truth.scan_uid]
         given = load_intrinsics(manifest.intrinsics)[truth.scan_uid][(width, height)].camera
         # the synthetic scans are rendered with the clip camera of the intrinsics file
-        renderings = ReferenceRenderings.load(r.list_path, r.images_dir, given)
+        renderings = ReferenceRenderings(r.images_dir, tuple(load_renderings(r.list_path)), given)
         camera = None if args.self_calibrate else given
         poses = pose_clip(frames, renderings, work / "poses" / clip_uid, conf, camera)
         errors = clip_errors(poses, truth)

@@ -29,16 +29,13 @@ from pathlib import Path
 import numpy as np
 
 from egoloc.cli import setup_logging
-from egoloc.data.synthetic.export import (
-    DIFFICULTIES,
-    WorldSettings,
-    clip_camera,
-    generate_world,
-    world_scene,
-)
+from egoloc.data.synthetic.cameras import clip_camera
+from egoloc.data.synthetic.export import generate_world, world_scene
 from egoloc.data.synthetic.render import Renderer
+from egoloc.data.synthetic.settings import DIFFICULTIES, WorldSettings
 from egoloc.data.synthetic.truth import centre_errors, load_clip_truth, load_world
-from egoloc.geometry.sfm import SfMConfig, reconstruct
+from egoloc.geometry.sfm.config import SfMConfig
+from egoloc.geometry.sfm.reconstruction import reconstruct
 from egoloc.utils.io import write_json
 
 

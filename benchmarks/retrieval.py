@@ -38,20 +38,17 @@ from torchvision.ops import box_iou
 from tqdm.auto import tqdm
 
 from egoloc.cli import setup_logging
-from egoloc.data.ego4d import VQ2DQuery, load_vq2d
+from egoloc.data.ego4d.vq2d import VQ2DQuery, load_vq2d
+from egoloc.data.images import image_to_tensor
 from egoloc.data.synthetic.cli import add_world_arguments, world_settings
-from egoloc.data.synthetic.export import WorldSettings, generate_world
+from egoloc.data.synthetic.export import generate_world
+from egoloc.data.synthetic.settings import WorldSettings
 from egoloc.data.synthetic.truth import load_clip_truth, query_object
-from egoloc.data.vq2d import image_to_tensor
-from egoloc.models.module import (
-    DEFAULT_CHECKPOINT,
-    SHIPPED_MODEL_SEEDS,
-    RetrievalModel,
-    load_retrieval_model,
-)
+from egoloc.models.module import DEFAULT_CHECKPOINT, SHIPPED_MODEL_SEEDS, RetrievalModel
 from egoloc.retrieval.peaks import STRATEGIES, PeakConfig
-from egoloc.retrieval.result import true_track
+from egoloc.retrieval.result import select_responses
 from egoloc.retrieval.scoring import ScoringConfig, model_identity, score_clip
+from egoloc.stages.models import load_models
 from egoloc.utils.io import write_json
 
 log = logging.getLogger("egoloc.benchmarks.retrieval")
@@ -99,11 +96,11 @@ def selection_figures(
         responses = score_clip(
             model, manifest.frames, clip, clip_queries, scoring, model_id=model_id
         )
-        for q, r in zip(clip_queries, responses, strict=True):
-            column = query_object(manifest, q.key) - 1
-            track, _ = true_track(q)
-            for strategy in MEASURED:
-                picked = r.select(PeakConfig(strategy=strategy), true_frames=track).selected
+        for strategy in MEASURED:
+            chosen = select_responses(responses, clip_queries, PeakConfig(strategy=strategy))
+            for q, r in zip(clip_queries, chosen, strict=True):
+                column = query_object(manifest, q.key) - 1
+                picked = r.selected
                 selected[strategy] += len(picked)
                 answered[strategy] += bool(picked)
                 for s in picked:
@@ -206,7 +203,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         work = args.work or Path(tmp)
         manifest = generate_world(work / f"world-seed{args.seed}", args.seed, settings)
         queries = load_vq2d(manifest.vq2d).queries
-        model = load_retrieval_model(args.checkpoint, device=args.device)
+        model = load_models(args.checkpoint, device=args.device).retrieval
         scoring = ScoringConfig(
             batch_size=args.batch_size, num_workers=args.num_workers, progress=False
         )

@@ -33,8 +33,10 @@ from typing import Any
 import torch
 from lightning import Trainer
 
-from egoloc.data.synthetic.export import WorldSettings, generate_world
-from egoloc.data.vq2d import VQ2DDataModule
+from egoloc.data.feature_cache import CachedSamples
+from egoloc.data.synthetic.export import generate_world
+from egoloc.data.synthetic.settings import WorldSettings
+from egoloc.models.datamodule import VQ2DDataModule
 from egoloc.models.detector import FrozenDetector, read_checkpoint, resolve_weights
 from egoloc.models.labels import SIZE_GROUPS
 from egoloc.models.module import (
@@ -180,8 +182,10 @@ def main(argv: list[str] | None = None) -> int:
         )
         if cache == "memory":
             timing["cache_fill_s"] = time.perf_counter() - start
-            timing["cache_mb"] = dm.datasets["train"].cache.nbytes() / 1e6
-            timing["cache_samples"] = len(dm.datasets["train"])
+            cached = dm.datasets["train"]
+            assert isinstance(cached, CachedSamples)
+            timing["cache_mb"] = cached.cache.nbytes() / 1e6
+            timing["cache_samples"] = len(cached)
         key = "samples_per_s_cached" if cache == "memory" else "samples_per_s_uncached"
         timing[key] = throughput(module, dm, args.steps)
 

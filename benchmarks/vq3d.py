@@ -21,18 +21,21 @@ import statistics
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import yaml
 
 from egoloc.cli import setup_logging
 from egoloc.data.manifest import Manifest
 from egoloc.data.synthetic.cli import add_world_arguments, world_settings
-from egoloc.data.synthetic.export import WorldSettings, generate_world
+from egoloc.data.synthetic.export import generate_world
+from egoloc.data.synthetic.settings import WorldSettings
 from egoloc.evaluation import evaluate
-from egoloc.geometry.sfm import SfMConfig
-from egoloc.models.module import DEFAULT_CHECKPOINT, load_retrieval_model
+from egoloc.geometry.sfm.config import SfMConfig
+from egoloc.models.module import DEFAULT_CHECKPOINT
 from egoloc.pipeline import Dataset, PipelineConfig, predictions_for, run_dataset
 from egoloc.retrieval.peaks import PeakConfig
+from egoloc.stages.models import load_models
 from egoloc.utils.io import write_json
 from egoloc.vq3d import LocalizationConfig
 
@@ -73,37 +76,34 @@ def main(argv: list[str] | None = None) -> int:
     manifest = generate_world(work / "world", args.seed, settings)
     make_world_s = time.perf_counter() - t
     dataset = Dataset.from_manifest(Manifest.load(manifest.root))
-    model = load_retrieval_model(args.model)
-    depth_model = None
-    if args.depth_weights is not None:
-        from egoloc.models.depth_net import load_depth_model
-
-        depth_model = load_depth_model(args.depth_weights)
+    models = load_models(
+        args.model, depth=args.depth_weights is not None, depth_weights=args.depth_weights
+    )
     default = PipelineConfig()
     configs = {
         "default": default,
-        "paper": paper_config(depth_model is not None),
+        "paper": paper_config(models.depth is not None),
         "true_2d": dataclasses.replace(
             default, peaks=dataclasses.replace(default.peaks, strategy="gt_track_boxes")
         ),
     }
-    out: dict[str, object] = {
+    out: dict[str, Any] = {
         "seed": args.seed,
         "model": str(args.model),
-        "objectness_weight": model.score_config.objectness_weight,
+        "objectness_weight": models.retrieval.score_config.objectness_weight,
         "world": dataclasses.asdict(settings),
         "make_world_s": make_world_s,
         "paper_depth": configs["paper"].localization.depth
         + (
             ""
-            if depth_model is not None
+            if models.depth is not None
             else " (no depth weights: SfM points instead of the network)"
         ),
     }
     rows = []
     for name, config in configs.items():
         t = time.perf_counter()
-        results = run_dataset(dataset, model, work / "work", config, depth_model=depth_model)
+        results = run_dataset(dataset, models, work / "work", config)
         metrics = evaluate(dataset.vq3d, predictions_for(dataset, results)).metrics
         out[name] = metrics
         out[f"{name}_wall_s"] = time.perf_counter() - t

@@ -18,10 +18,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from egoloc.data.ego4d import load_vq2d
-from egoloc.data.synthetic.export import WorldSettings, generate_world
+from egoloc.data.ego4d.vq2d import load_vq2d
+from egoloc.data.synthetic.export import generate_world
+from egoloc.data.synthetic.settings import WorldSettings
 from egoloc.data.video import write_video
-from egoloc.locate import locate
+from egoloc.locate.run import locate
 
 REPO = Path(__file__).resolve().parents[1]
 SETTINGS = WorldSettings(

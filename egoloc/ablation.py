@@ -27,6 +27,7 @@ from typing import Any
 
 from egoloc.evaluation import evaluate
 from egoloc.pipeline import Dataset, PipelineConfig, default_peaks, predictions_for, run_dataset
+from egoloc.stages.models import Models, load_models
 from egoloc.utils.io import atomic_write, write_json
 
 log = logging.getLogger("egoloc.ablation")
@@ -91,34 +92,33 @@ COLUMNS = ("succ", "succ_star", "l2", "angle", "qwp")
 
 def run_ablations(
     dataset: Dataset,
-    model: Any,
+    models: Models,
     work_dir: str | Path,
     base: PipelineConfig,
     tables: list[str] | None = None,
-    depth_model: Any = None,
 ) -> dict[str, list[dict[str, Any]]]:
     """Run the ablation tables.
 
     Args:
         dataset: a dataset whose VQ3D file has ground truth.
-        model: the retrieval model.
+        models: the retrieval model, and the depth network for the ``network`` row (without
+            it that row is skipped).
         work_dir: the pipeline's work folder (caches shared by every row).
         base: the settings every row starts from.
         tables: which tables (default: all of :data:`TABLES`).
-        depth_model: a loaded depth network for the ``network`` row (``None``: skipped).
 
     Returns:
         Per table, one row per variant: its label, the metrics (or why it was skipped).
     """
     out: dict[str, list[dict[str, Any]]] = {}
     for table in tables or list(TABLES):
-        rows = []
+        rows: list[dict[str, Any]] = []
         for label, variant in TABLES[table]:
             config = variant(base)
-            if "network" in config.localization.depth and depth_model is None:
+            if "network" in config.localization.depth and models.depth is None:
                 rows.append({"variant": label, "skipped": "no depth weights given"})
                 continue
-            results = run_dataset(dataset, model, work_dir, config, depth_model=depth_model)
+            results = run_dataset(dataset, models, work_dir, config)
             metrics = evaluate(dataset.vq3d, predictions_for(dataset, results)).metrics
             log.info("%s / %s: %s", table, label, metrics)
             rows.append({"variant": label, **metrics})
@@ -165,7 +165,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from egoloc.data.manifest import Manifest
     from egoloc.errors import InputError
-    from egoloc.models.module import DEFAULT_CHECKPOINT, load_retrieval_model
 
     tables = [t.strip() for t in args.tables.split(",") if t.strip()]
     unknown = [t for t in tables if t not in TABLES]
@@ -176,13 +175,13 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(
             dataset.vq3d.path or args.data, "3d_annotation_1", "a VQ3D file with ground truth"
         )
-    model = load_retrieval_model(args.model or DEFAULT_CHECKPOINT, device=args.device)
-    depth_model = None
-    if args.depth_weights is not None:
-        from egoloc.models.depth_net import load_depth_model
-
-        depth_model = load_depth_model(args.depth_weights, device=args.device)
-    result = run_ablations(dataset, model, args.out / "work", PipelineConfig(), tables, depth_model)
+    models = load_models(
+        args.model,
+        depth=args.depth_weights is not None,
+        depth_weights=args.depth_weights,
+        device=args.device,
+    )
+    result = run_ablations(dataset, models, args.out / "work", PipelineConfig(), tables)
     text = format_tables(result)
     with atomic_write(args.out / "ablations.md") as f:
         f.write("# Ablations\n\n" + text)

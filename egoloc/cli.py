@@ -1,9 +1,12 @@
 """egoloc: locate visual queries in 3D from egocentric video.
 
-Each subcommand lives in the module that owns its stage and exposes two functions:
+Each subcommand lives in the module that owns its stage and exposes either two functions,
 ``add_arguments(parser: argparse.ArgumentParser) -> None`` and
-``run(args: argparse.Namespace) -> int`` (the exit code). Only the module of the subcommand
-being run is imported, so ``egoloc evaluate`` does not import torch.
+``run(args: argparse.Namespace) -> int`` (the exit code), or, for the commands of
+:data:`OWN_PARSER`, one: ``cli(argv: Sequence[str]) -> int``, which parses the arguments after
+the command itself (a typed ``main(...)`` under jsonargparse, reading YAML with ``--config``).
+Only the module of the subcommand being run is imported, so ``egoloc evaluate`` does not
+import torch.
 
 Errors meant for the user (:class:`egoloc.errors.EgolocError`) are printed as one line and
 give exit code 2; an unexpected exception is a bug and keeps its traceback.
@@ -28,8 +31,13 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "export-model": ("egoloc.models.module", "slim a Siamese checkpoint for inference or shipping"),
     "retrieve": ("egoloc.retrieval.retrieve", "VQ2D retrieval: score clips, pick response frames"),
     "ablate": ("egoloc.ablation", "the paper's ablation tables on a dataset with ground truth"),
-    "locate": ("egoloc.locate", "where did I last see this object? (your video + a photo)"),
+    "locate": (
+        "egoloc.locate.command",
+        "where did I last see this object? (your video + a photo)",
+    ),
 }
+OWN_PARSER = frozenset({"locate"})
+"""Subcommands whose module parses its own arguments: ``cli(argv) -> int``."""
 
 
 class _StderrHandler(logging.StreamHandler):
@@ -59,7 +67,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     for name, (module, help_text) in SUBCOMMANDS.items():
         p = sub.add_parser(name, help=help_text, description=help_text)
         p.set_defaults(_module=module)
-        if name == command:
+        if name == command and name not in OWN_PARSER:
             importlib.import_module(module).add_arguments(p)
     return parser
 
@@ -67,10 +75,15 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     command = next((a for a in argv if not a.startswith("-")), None)
+    rest: list[str] = []
+    if command in OWN_PARSER:  # the options before the command are egoloc's, after it its own
+        at = argv.index(command) + 1
+        argv, rest = argv[:at], argv[at:]
     args = build_parser(command if command in SUBCOMMANDS else None).parse_args(argv)
     setup_logging(args.verbose)
     try:
-        return int(importlib.import_module(args._module).run(args) or 0)
+        module = importlib.import_module(args._module)
+        return int((module.cli(rest) if command in OWN_PARSER else module.run(args)) or 0)
     except EgolocError as e:
         print(f"egoloc {args.command}: error: {e}", file=sys.stderr)
         return 2

@@ -23,7 +23,7 @@ Readings where the official scripts leave a choice:
   the official scripts, which skip such a query); a prediction for a query that is not in the
   ground truth is counted (``extra``) and reported, never scored.
 * The query-frame vector is read from ``pred_3d_vec_query_frame``, or from ``pred_3d_vec``
-  when that key is absent (:func:`egoloc.data.ego4d.load_predictions`).
+  when that key is absent (:func:`egoloc.data.ego4d.predictions.load_predictions`).
 * A query-frame vector without a ``query_frame_pose`` counts for ``succ`` and ``qwp`` (the
   official scripts test only the vector), but has no angle: the ground truth cannot be
   expressed in a query frame whose pose is unknown. Such queries are counted (``no_pose``).
@@ -45,19 +45,14 @@ import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeGuard, cast
 
 import numpy as np
 
-from egoloc.data.ego4d import (
-    PathLike,
-    Prediction,
-    QueryKey,
-    VQ3DFile,
-    VQ3DQuery,
-    load_predictions,
-    load_vq3d,
-)
+from egoloc.data.ego4d.fields import PathLike
+from egoloc.data.ego4d.predictions import Prediction, load_predictions
+from egoloc.data.ego4d.records import QueryKey
+from egoloc.data.ego4d.vq3d import VQ3DFile, VQ3DQuery, load_vq3d
 from egoloc.errors import InputError
 from egoloc.geometry.pose import invert_pose, transform_points
 from egoloc.utils.io import atomic_write, write_json
@@ -239,7 +234,7 @@ class EvalResult:
                 )
 
 
-def _is_prediction_mapping(data: Mapping[Any, Any]) -> bool:
+def _is_prediction_mapping(data: Mapping[Any, Any]) -> TypeGuard[Mapping[QueryKey, Prediction]]:
     return "videos" not in data and all(isinstance(k, QueryKey) for k in data)
 
 
@@ -270,12 +265,13 @@ def evaluate(
         raise InputError(gt_source, str(unlabelled.key), "3D boxes (labelled ground truth)")
 
     if isinstance(predictions, Mapping) and _is_prediction_mapping(predictions):
-        preds: Mapping[QueryKey, Prediction] = predictions
+        preds = predictions
         invalid: list[QueryKey] = []
         clips = {k.clip_uid for k in preds}
         pred_source: PathLike = "predictions"
     else:
-        loaded = load_predictions(predictions)
+        # not predictions by query key: a submission file or its parsed JSON
+        loaded = load_predictions(cast("PathLike | Mapping[str, Any]", predictions))
         preds, invalid, clips = loaded.predictions, list(loaded.invalid), set(loaded.clip_uids)
         pred_source = loaded.path or "predictions"
         if gt.split is not None and loaded.split is not None and loaded.split != gt.split:

@@ -1,14 +1,15 @@
-"""The VQ3D pipeline, one clip at a time, every stage cached (DESIGN.md).
+"""The VQ3D pipeline over a dataset: one short chain of the stages per clip (DESIGN.md).
 
-For one clip, :func:`run_clip` reads as the paper's method::
+For one clip, :func:`run_clip` chains the stages of :mod:`egoloc.stages`::
 
-    poses     = pose_clip(frames, renderings, ...)   # every frame posed (or not), scan frame
-    responses = score_clip(model, frames, queries)   # one pass: every query's score signal
-    selected  = response.select(peaks)               # the response frames
-    location  = localize_query(selected, poses, depth)  # depth, back-projection, aggregation
+    poses     = pose_clip(frames, renderings, clip_dir / "sfm", config.sfm, camera)  # ClipPoses
+    scored    = score_clip(models.retrieval, frames, clip, queries, config.scoring, ...)
+    responses = select_responses(scored, queries, config.peaks)     # the response frames
+    location  = localize(response, poses, config.localization, ...)  # one per query
 
-and :func:`run_dataset` runs it over a dataset's clips (optionally one shard of them) and
-gathers a :class:`egoloc.data.ego4d.Prediction` per VQ3D query set.
+and :func:`run_dataset` runs it over a dataset's clips (optionally one shard of them,
+:mod:`egoloc.stages.shards`); :func:`predictions_for` gathers a
+:class:`egoloc.data.ego4d.predictions.Prediction` per VQ3D query set.
 
 Work folder (``work_dir``)::
 
@@ -23,47 +24,43 @@ result with a ``failure``; its queries get explicit nulls and the other clips go
 
 from __future__ import annotations
 
+import functools
 import logging
-import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
-import numpy as np
-
-from egoloc.data.ego4d import (
-    Prediction,
-    QueryKey,
-    VQ2DFile,
-    VQ2DQuery,
-    VQ3DFile,
-    link_vq3d_to_vq2d,
-    load_intrinsics,
-    load_mapping,
-    load_vq2d,
-    load_vq3d,
-)
+from egoloc.data.ego4d.intrinsics import load_intrinsics
+from egoloc.data.ego4d.mapping import link_vq3d_to_vq2d, load_mapping
+from egoloc.data.ego4d.predictions import Prediction
+from egoloc.data.ego4d.records import QueryKey
+from egoloc.data.ego4d.renderings import load_renderings
+from egoloc.data.ego4d.vq2d import VQ2DFile, VQ2DQuery, load_vq2d
+from egoloc.data.ego4d.vq3d import VQ3DFile, load_vq3d
 from egoloc.data.frames import FrameSource
 from egoloc.data.manifest import Manifest
 from egoloc.errors import EgolocError, InputError
 from egoloc.geometry.camera import Camera
 from egoloc.geometry.clip_poses import pose_clip
-from egoloc.geometry.depth import make_depth_source
 from egoloc.geometry.registration import ReferenceRenderings
-from egoloc.geometry.sfm import ClipPoses, SfMConfig
+from egoloc.geometry.sfm.config import SfMConfig
+from egoloc.geometry.sfm.record import ClipPoses
 from egoloc.retrieval.peaks import PeakConfig
-from egoloc.retrieval.result import QueryResponse, true_track
-from egoloc.retrieval.scoring import ScoringConfig, model_identity, score_clip
+from egoloc.retrieval.result import QueryResponse, select_responses
+from egoloc.retrieval.scoring import ScoringConfig, score_clip
+from egoloc.stages.camera import frames_camera
+from egoloc.stages.localize import localize
+from egoloc.stages.models import Models
+from egoloc.stages.steps import Steps
 from egoloc.utils.io import write_json
-from egoloc.vq3d import LocalizationConfig, QueryLocation, localize_query
-
-if TYPE_CHECKING:
-    from egoloc.models.module import RetrievalModel
+from egoloc.vq3d import LocalizationConfig, QueryLocation
 
 log = logging.getLogger("egoloc.pipeline")
 
 RESULT_NAME = "result.json"
+STAGES = ("poses", "retrieval", "localization")
+"""The timed steps of :func:`run_clip` (the keys of :attr:`ClipResult.timings`)."""
 
 
 def default_peaks() -> PeakConfig:
@@ -130,9 +127,9 @@ class Dataset:
             for scan, by_size in load_intrinsics(manifest.intrinsics).items():
                 intrinsics[scan] = {size: i.camera for size, i in by_size.items()}
         renderings = {
-            scan: ReferenceRenderings.load(
-                r.list_path,
+            scan: ReferenceRenderings(
                 r.images_dir,
+                tuple(load_renderings(r.list_path)),
                 None if r.camera is None else Camera.from_dict(r.camera, f"renderings of {scan}"),
             )
             for scan, r in manifest.renderings.items()
@@ -211,23 +208,19 @@ def true_depth_context(
 def run_clip(
     dataset: Dataset,
     clip_uid: str,
-    model: RetrievalModel,
+    models: Models,
     work_dir: str | Path,
     config: PipelineConfig,
-    *,
-    model_id: str | None = None,
-    depth_model: Any = None,
 ) -> ClipResult:
     """Run every stage on one clip and localise each of its VQ3D queries.
 
     Args:
         dataset: the loaded dataset.
         clip_uid: the clip.
-        model: the retrieval model (frozen detector + Siamese head).
+        models: the retrieval model, and the depth network for ``localization.depth ==
+            "network"``.
         work_dir: the run's work folder (this clip's caches go to ``work_dir/clip_uid``).
         config: the pipeline settings.
-        model_id: the model's identity for the retrieval cache (computed when ``None``).
-        depth_model: a loaded depth network, for ``localization.depth == "network"``.
 
     Returns:
         The clip's result, also written to ``work_dir/clip_uid/result.json``.
@@ -235,49 +228,65 @@ def run_clip(
     clip_dir = Path(work_dir) / clip_uid
     links = [(q3, q2) for q3, q2 in dataset.links if q3.key.clip_uid == clip_uid]
     queries = list({q2.key: q2 for _, q2 in links}.values())
-    timings: dict[str, float] = {}
+    steps = Steps(STAGES, log, prefix=f"clip {clip_uid}: ")
     poses: ClipPoses | None = None
     responses: dict[QueryKey, QueryResponse] = {}
     try:
         frames = clip_frames(dataset.frames, clip_uid)
         scan = links[0][0].scan_uid
-        t = time.perf_counter()
-        camera = _known_camera(dataset, scan, frames[0][1])
-        poses = pose_clip(
-            frames, dataset.renderings.get(scan), clip_dir / "sfm", config.sfm, camera
-        )
-        timings["poses"] = time.perf_counter() - t
-        t = time.perf_counter()
-        scored = score_clip(
-            model,
-            dataset.frames,
-            clip_uid,
-            queries,
-            config.scoring,
-            cache_dir=work_dir,
-            model_id=model_id,
-        )
-        timings["retrieval"] = time.perf_counter() - t
-        for q2, r in zip(queries, scored, strict=True):
-            track, track_boxes = true_track(q2)
-            responses[q2.key] = r.select(config.peaks, true_frames=track, true_boxes=track_boxes)
+        with steps("poses"):
+            camera = _known_camera(dataset, scan, frames[0][1])
+            renderings = dataset.renderings.get(scan)
+            poses = pose_clip(frames, renderings, clip_dir / "sfm", config.sfm, camera)
+        with steps("retrieval"):
+            scored = score_clip(
+                models.retrieval,
+                dataset.frames,
+                clip_uid,
+                queries,
+                config.scoring,
+                cache_dir=work_dir,
+                model_id=models.retrieval_id,
+            )
+            selected = select_responses(scored, queries, config.peaks)
+            responses = {q2.key: r for q2, r in zip(queries, selected, strict=True)}
         failure = poses.failure if not poses.registered else None
     except EgolocError as e:
         log.error("clip %s failed: %s", clip_uid, e)
         failure = str(e)
-
-    t = time.perf_counter()
-    locations: dict[QueryKey, QueryLocation] = {}
-    for q2 in queries:
-        response = responses.get(q2.key)
-        if poses is None or response is None:
-            locations[q2.key] = QueryLocation(None, None, None, "reconstruction", reason=failure)
-            continue
-        locations[q2.key] = _localize(dataset, clip_uid, q2, response, poses, config, depth_model)
-    timings["localization"] = time.perf_counter() - t
-    result = ClipResult(clip_uid, locations, responses, poses, failure, timings)
+    with steps("localization"):
+        locations = {
+            q2.key: _localize(
+                dataset, clip_uid, q2, responses.get(q2.key), poses, failure, models, config
+            )
+            for q2 in queries
+        }
+    result = ClipResult(clip_uid, locations, responses, poses, failure, steps.timings)
     write_json(clip_dir / RESULT_NAME, result.to_json())
     return result
+
+
+def _localize(
+    dataset: Dataset,
+    clip_uid: str,
+    query: VQ2DQuery,
+    response: QueryResponse | None,
+    poses: ClipPoses | None,
+    failure: str | None,
+    models: Models,
+    config: PipelineConfig,
+) -> QueryLocation:
+    """The localisation stage of one query of the dataset (nulls when its clip failed)."""
+    if poses is None or response is None:
+        return QueryLocation(None, None, None, "reconstruction", reason=failure)
+    return localize(
+        response,
+        poses,
+        config.localization,
+        read_image=functools.partial(dataset.frames.read, clip_uid),
+        depth_model=models.depth,
+        truth=functools.partial(true_depth_context, dataset.manifest, clip_uid, query),
+    )
 
 
 def _known_camera(dataset: Dataset, scan: str, first_frame: Path) -> Camera | None:
@@ -291,34 +300,7 @@ def _known_camera(dataset: Dataset, scan: str, first_frame: Path) -> Camera | No
     if image is None:
         raise InputError(first_frame, None, "a readable image file")
     h, w = image.shape[:2]
-    if (w, h) in by_size:
-        return by_size[(w, h)]
-    # another resolution of the same camera: rescale the closest aspect ratio
-    (sw, sh), cam = min(by_size.items(), key=lambda kv: abs(kv[0][0] / kv[0][1] - w / h))
-    log.info("scan %s: intrinsics for %dx%d rescaled from %dx%d", scan, w, h, sw, sh)
-    return cam.scaled(w, h)
-
-
-def _localize(
-    dataset: Dataset,
-    clip_uid: str,
-    query: VQ2DQuery,
-    response: QueryResponse,
-    poses: ClipPoses,
-    config: PipelineConfig,
-    depth_model: Any,
-) -> QueryLocation:
-    loc_conf = config.localization
-    depth = None
-    read_image: Callable[[int], np.ndarray] | None = None
-    if loc_conf.method == "backproject":
-        ctx: dict[str, Any] = {"clip_poses": poses, "model": depth_model, **loc_conf.depth_settings}
-        if "true" in loc_conf.depth:
-            ctx.update(true_depth_context(dataset.manifest, clip_uid, query))
-        depth = make_depth_source(loc_conf.depth, **ctx)
-        if "network" in loc_conf.depth:
-            read_image = lambda frame: dataset.frames.read(clip_uid, frame)  # noqa: E731
-    return localize_query(response, poses, depth, loc_conf, read_image)
+    return frames_camera(by_size, w, h)
 
 
 def predictions_for(dataset: Dataset, results: Sequence[ClipResult]) -> dict[QueryKey, Prediction]:
@@ -343,12 +325,11 @@ def predictions_for(dataset: Dataset, results: Sequence[ClipResult]) -> dict[Que
 
 def run_dataset(
     dataset: Dataset,
-    model: RetrievalModel,
+    models: Models,
     work_dir: str | Path,
     config: PipelineConfig,
     *,
     clips: Sequence[str] | None = None,
-    depth_model: Any = None,
     progress: Callable[[Sequence[str]], Any] | None = None,
 ) -> list[ClipResult]:
     """Run :func:`run_clip` over clips (default: all the dataset's clips).
@@ -357,110 +338,17 @@ def run_dataset(
         progress: wraps the clip list for a progress bar (e.g. ``tqdm``), optional.
     """
     clips = list(dataset.clips() if clips is None else clips)
-    model_id = model_identity(model)
-    results = []
-    for clip_uid in progress(clips) if progress else clips:
-        results.append(
-            run_clip(
-                dataset,
-                clip_uid,
-                model,
-                work_dir,
-                config,
-                model_id=model_id,
-                depth_model=depth_model,
-            )
-        )
-    return results
+    return [
+        run_clip(dataset, clip_uid, models, work_dir, config)
+        for clip_uid in (progress(clips) if progress else clips)
+    ]
 
 
-def shard(clips: Sequence[str], num_shards: int, shard_index: int) -> list[str]:
-    """The clips of one shard: every ``num_shards``-th clip of the sorted list."""
-    if num_shards < 1 or not 0 <= shard_index < num_shards:
-        raise InputError(
-            "--shard-index", None, f"0 <= shard_index < num_shards ({num_shards})", shard_index
-        )
-    return sorted(clips)[shard_index::num_shards]
+def clip_outcomes(results: Sequence[ClipResult]) -> dict[str, dict[str, Any]]:
+    """Per clip, its ``failure`` and ``timings`` (the run's record of each clip)."""
+    return {r.clip_uid: {"failure": r.failure, "timings": r.timings} for r in results}
 
 
 def config_to_json(config: PipelineConfig) -> dict[str, Any]:
     """The settings as JSON (for reports and the run's record)."""
     return asdict(config)
-
-
-SHARD_FORMAT = "egoloc-vq3d-shard"
-
-
-def shard_path(out_dir: str | Path, num_shards: int, shard_index: int) -> Path:
-    """Where shard ``shard_index`` of ``num_shards`` keeps its predictions."""
-    return Path(out_dir) / "shards" / f"shard-{shard_index:03d}-of-{num_shards:03d}.json"
-
-
-def save_shard(
-    path: str | Path,
-    predictions: dict[QueryKey, Prediction],
-    results: Sequence[ClipResult],
-    settings: dict[str, Any],
-) -> None:
-    """Write one shard's predictions and clip outcomes atomically."""
-    write_json(
-        path,
-        {
-            "format": SHARD_FORMAT,
-            "version": 1,
-            "settings": settings,
-            "clips": {r.clip_uid: {"failure": r.failure, "timings": r.timings} for r in results},
-            "predictions": [
-                {
-                    "clip_uid": k.clip_uid,
-                    "annotation_index": k.annotation_index,
-                    "qset_id": k.qset_id,
-                    **p.to_ego4d(),
-                }
-                for k, p in predictions.items()
-            ],
-        },
-    )
-
-
-def merge_shards(
-    out_dir: str | Path, num_shards: int
-) -> tuple[dict[QueryKey, Prediction], dict[str, dict[str, Any]], list[int]]:
-    """Gather every shard's predictions.
-
-    Returns:
-        ``(predictions, clips, missing)``: the predictions by VQ3D key, each clip's failure and
-        timings, and the indices of the shards whose file does not exist yet.
-
-    Raises:
-        InputError: a shard file that is malformed or was made with other settings than the
-            first one.
-    """
-    from egoloc.utils.io import read_json
-
-    predictions: dict[QueryKey, Prediction] = {}
-    clips: dict[str, dict[str, Any]] = {}
-    missing: list[int] = []
-    settings = None
-    for i in range(num_shards):
-        path = shard_path(out_dir, num_shards, i)
-        if not path.is_file():
-            missing.append(i)
-            continue
-        data = read_json(path, SHARD_FORMAT)
-        if settings is None:
-            settings = data.get("settings")
-        elif data.get("settings") != settings:
-            raise InputError(path, "settings", "the same settings as the other shards")
-        clips.update(data.get("clips", {}))
-        for j, p in enumerate(data.get("predictions", [])):
-            try:
-                key = QueryKey(str(p["clip_uid"]), int(p["annotation_index"]), str(p["qset_id"]))
-                predictions[key] = Prediction(
-                    world=p.get("pred_3d_vec_world"),
-                    query=p.get("pred_3d_vec_query_frame"),
-                    query_pose=p.get("query_frame_pose"),
-                )
-            except (KeyError, TypeError, ValueError) as e:
-                raise InputError(path, f"predictions[{j}]", "a prediction record", str(e)) from None
-    return predictions, clips, missing

@@ -26,10 +26,10 @@ from typing import Any, Literal
 import numpy as np
 
 from egoloc.errors import InputError
-from egoloc.geometry.aggregate import AGGREGATIONS, aggregate
+from egoloc.geometry.aggregate import AGGREGATIONS, Aggregation, aggregate
 from egoloc.geometry.depth import DepthSource
 from egoloc.geometry.localize import backproject, box_center, to_camera_frame, triangulate
-from egoloc.geometry.sfm import ClipPoses
+from egoloc.geometry.sfm.record import ClipPoses
 from egoloc.retrieval.result import QueryResponse
 
 log = logging.getLogger("egoloc.vq3d")
@@ -48,10 +48,11 @@ class LocalizationConfig:
         aggregation: one of ``last``, ``mean``, ``nms``, ``weighted``.
         nms_radius: metres (or reconstruction units): points fused around the best one by
             ``nms``.
-        depth: the depth source name (:func:`egoloc.geometry.depth.make_depth_source`):
+        depth: the depth source name (:func:`egoloc.stages.depth.make_depth_source`):
             ``sfm``, ``network``, ``true``, ``noisy:<inner>``, ``random``.
         depth_settings: extra settings of the depth source (``min_points``, ``shrink``,
-            ``weights``, ``scale_sigma``, ...).
+            ``scale_sigma``, ...), and of the network where it is loaded (``weights``,
+            ``arch``, ``max_depth``: :func:`egoloc.stages.models.load_depth_network`).
         min_score: response frames whose score is below it are not used.
         max_reprojection_px: a triangulated point whose median reprojection error over the
             views exceeds this is refused (the views do not see one point: some box is on
@@ -59,7 +60,7 @@ class LocalizationConfig:
     """
 
     method: Literal["backproject", "triangulate"] = "backproject"
-    aggregation: str = "weighted"
+    aggregation: Aggregation = "weighted"
     nms_radius: float = 0.5
     depth: str = "sfm"
     depth_settings: dict[str, Any] = field(default_factory=dict)
@@ -155,7 +156,9 @@ def localize_query(
     units = "metres" if poses.registered else "reconstruction"
     query_pose, query_model = _frame_pose(poses, response.query_frame)
 
-    def missing(reason: str, frames: list[int] | None = None, scores: np.ndarray | None = None):
+    def missing(
+        reason: str, frames: list[int] | None = None, scores: np.ndarray | None = None
+    ) -> QueryLocation:
         return QueryLocation(
             None,
             None,

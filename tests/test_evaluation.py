@@ -13,15 +13,9 @@ import numpy as np
 import pytest
 
 from egoloc.cli import main
-from egoloc.data.ego4d import (
-    Box3D,
-    Prediction,
-    QueryKey,
-    VQ3DQuery,
-    fill_vq3d_template,
-    load_vq3d,
-    write_vq3d,
-)
+from egoloc.data.ego4d.predictions import Prediction, fill_vq3d_template
+from egoloc.data.ego4d.records import QueryKey
+from egoloc.data.ego4d.vq3d import Box3D, VQ3DQuery, load_vq3d, write_vq3d
 from egoloc.errors import InputError
 from egoloc.evaluation import METRIC_KEYS, evaluate, score_query, success_threshold
 

@@ -11,7 +11,8 @@ from pathlib import Path
 import pytest
 
 from egoloc.cli import main as egoloc_main
-from egoloc.data.ego4d import load_predictions, load_vq3d
+from egoloc.data.ego4d.predictions import load_predictions
+from egoloc.data.ego4d.vq3d import load_vq3d
 from egoloc.pipeline import PipelineConfig
 
 REPO = Path(__file__).resolve().parents[1]
@@ -146,7 +147,7 @@ def test_bad_dataset_and_shard_settings_are_clear_errors(tmp_path, capsys, write
     assert infer.cli(["--out", str(tmp_path / "o"), "--model", str(tmp_path / "none.pt")]) == 2
     assert "none.pt" in capsys.readouterr().err and not (tmp_path / "o" / "world").exists()
     from egoloc.errors import InputError
-    from egoloc.pipeline import shard
+    from egoloc.stages.shards import shard
 
     with pytest.raises(InputError, match="shard_index"):
         shard(["a", "b"], 2, 2)
@@ -165,7 +166,7 @@ def test_a_clip_without_frames_is_named(tmp_path):
 def test_the_embedded_default_world_is_valid_and_small():
     """The other tests swap in a tinier world; the real default must still be one the
     generator accepts, and stay small enough for the 10-minute budget on 2 cores."""
-    from egoloc.data.synthetic.export import WorldSettings
+    from egoloc.data.synthetic.settings import WorldSettings
 
     settings = WorldSettings(**_infer_module().DEFAULT_WORLD)
     assert settings.scenes * settings.clips_per_scene * settings.frames <= 300

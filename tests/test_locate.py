@@ -13,22 +13,19 @@ import pytest
 from egoloc.cli import main
 from egoloc.data.video import write_video
 from egoloc.geometry.camera import Camera
-from egoloc.locate import (
+from egoloc.locate.answer import (
     EXIT_BAD_INPUT,
     EXIT_NO_RECONSTRUCTION,
-    LocateConfig,
     LocateError,
     confidence,
     confidence_level,
     describe_direction,
     format_time,
-    load_intrinsics,
-    load_query_photo,
-    locate,
     model_info,
-    parse_box,
-    parse_time,
 )
+from egoloc.locate.config import LocateConfig
+from egoloc.locate.inputs import load_intrinsics, load_query_photo, parse_box, parse_time
+from egoloc.locate.run import locate
 from egoloc.utils.io import write_json
 
 # ------------------------------------------------------------------------------ words
@@ -263,9 +260,9 @@ def _scene(tmp_path):
     """A hand-made clip: 12 frames of a camera sliding sideways past an object 3 m ahead, the
     decoded video, exact poses and sparse points, and the object's score signal."""
     from egoloc.data.video import decode_video
-    from egoloc.geometry.clip_poses import ClipPoses
     from egoloc.geometry.localize import to_camera_frame
     from egoloc.geometry.pose import look_at
+    from egoloc.geometry.sfm.record import ClipPoses
     from egoloc.retrieval.result import QueryResponse
 
     n, camera = 12, Camera.pinhole(80.0, 80.0, 48.0, 32.0, 96, 64)
@@ -299,8 +296,9 @@ def _scene(tmp_path):
 
 
 def test_report_of_a_found_object(tmp_path):
-    from egoloc.locate import ModelInfo, assemble_answer, write_report
-    from egoloc.report import MARKER_COLORS, read_ply
+    from egoloc.locate.answer import ModelInfo, assemble_answer
+    from egoloc.report.locate import write_report
+    from egoloc.report.ply import MARKER_COLORS, read_ply
     from egoloc.vq3d import LocalizationConfig, localize_query
 
     clip, poses, response, target = _scene(tmp_path)
@@ -330,7 +328,8 @@ def test_report_of_a_found_object(tmp_path):
 
 
 def test_report_of_an_object_not_found(tmp_path):
-    from egoloc.locate import ModelInfo, assemble_answer, write_report
+    from egoloc.locate.answer import ModelInfo, assemble_answer
+    from egoloc.report.locate import write_report
     from egoloc.retrieval.peaks import PeakConfig
 
     clip, poses, response, _ = _scene(tmp_path)
@@ -348,7 +347,8 @@ def test_report_of_an_object_not_found(tmp_path):
 
 
 def test_metric_scale_puts_the_answer_in_metres(tmp_path):
-    from egoloc.locate import ModelInfo, assemble_answer, load_depth_network, metric_scale
+    from egoloc.locate.answer import ModelInfo, assemble_answer
+    from egoloc.locate.run import load_depth, metric_scale
     from egoloc.models.depth_net import load_depth_model
     from egoloc.vq3d import LocalizationConfig, localize_query
 
@@ -368,8 +368,39 @@ def test_metric_scale_puts_the_answer_in_metres(tmp_path):
     np.testing.assert_allclose(answer.vector, location.query * scale)
     assert answer.direction.startswith(f"{np.linalg.norm(location.query) * scale:.2f} m ahead")
     with pytest.raises(LocateError, match="depth network .* cannot be loaded") as e:
-        load_depth_network(LocateConfig(depth_model=str(tmp_path / "none.pth")))
+        load_depth(LocateConfig(depth_model=str(tmp_path / "none.pth")))
     assert e.value.exit_code == EXIT_BAD_INPUT
+
+
+def test_back_projection_with_the_network_uses_the_loaded_one(tmp_path, monkeypatch):
+    """``depth: network`` back-projects with the network that was loaded (``--depth-model``),
+    and without one the usual cache's file is named before any long step."""
+    import dataclasses
+
+    from egoloc.locate.run import _localize, load_depth
+    from egoloc.stages.models import Models
+    from egoloc.vq3d import LocalizationConfig
+
+    class ThreeMetres:
+        """The object's z-depth in every frame (the camera slides sideways past it)."""
+
+        def predict(self, image, input_size=None):
+            return np.full(image.shape[:2], 3.0, np.float32)
+
+    clip, poses, response, target = _scene(tmp_path)
+    config = LocateConfig()
+    network = LocalizationConfig(method="backproject", depth="network")
+    net_config = dataclasses.replace(
+        config, pipeline=dataclasses.replace(config.pipeline, localization=network)
+    )
+    response = response.select(config.pipeline.peaks)
+    location, note = _localize(response, poses, clip, Models(None, ThreeMetres()), net_config)
+    assert note is None and location.frames == tuple(range(5, 11))
+    np.testing.assert_allclose(location.world, target, atol=1e-6)
+    monkeypatch.setenv("EGOLOC_CACHE", str(tmp_path / "cache"))
+    assert load_depth(config) is None  # triangulation, SfM depth as the fallback: no network
+    with pytest.raises(LocateError, match="depth_anything_v2_metric_hypersim_vits.pth"):
+        load_depth(net_config)
 
 
 def test_cli_missing_model(tmp_path, photo, capsys):
@@ -378,6 +409,76 @@ def test_cli_missing_model(tmp_path, photo, capsys):
         capsys, "--video", video, "--query", photo, "--model", tmp_path / "x.pt", "--out", tmp_path
     )
     assert code == EXIT_BAD_INPUT and "retrieval model" in err and "--model" in err
+
+
+def _handed_to_locate(monkeypatch, capsys, *args):
+    """What ``egoloc locate ARGS`` hands :func:`locate` (which is not run)."""
+    import egoloc.locate.command
+    from egoloc.locate.answer import LocateAnswer
+
+    seen = {}
+
+    def record(video, query, out, config, **kwargs):
+        seen.update(video=video, query=query, out=out, config=config, **kwargs)
+        return LocateAnswer(False, "not run", 0, 0.0, 0)
+
+    monkeypatch.setattr(egoloc.locate.command, "locate", record)
+    code = main(["locate", *map(str, args)])
+    assert code == 4 and capsys.readouterr().out.startswith("Not found: not run")
+    return seen
+
+
+def test_cli_keeps_its_flags_and_exposes_the_whole_pipeline(tmp_path, monkeypatch, capsys):
+    from egoloc.locate.config import default_pipeline
+
+    seen = _handed_to_locate(
+        monkeypatch, capsys, "--video", tmp_path / "kitchen.mp4", "--query", "keys.jpg",
+        "--query-box", "1,2,30,40", "--at-frame", "7", "--max-side", "320", "--depth-model",
+        "d.pth", "--no-report", "--pipeline.peaks.score_threshold", "0.4",
+        "--pipeline.sfm.overlap=5",
+    )  # fmt: skip
+    config = seen["config"]
+    assert seen["out"] == Path("locate-kitchen") and seen["query"] == Path("keys.jpg")
+    np.testing.assert_array_equal(seen["query_box"], [1, 2, 30, 40])
+    assert seen["at_frame"] == 7 and seen["at_seconds"] is None
+    assert (config.max_side, config.depth_model, config.report) == (320, "d.pth", False)
+    assert config.pipeline.peaks.score_threshold == 0.4 and config.pipeline.sfm.overlap == 5
+    assert config.pipeline.localization == default_pipeline().localization
+    seen = _handed_to_locate(
+        monkeypatch, capsys, "--video", "v.mp4", "--query", "k.jpg", "--at", "1:05",
+        "--out", tmp_path,
+    )  # fmt: skip
+    assert seen["at_seconds"] == 65 and seen["out"] == tmp_path and seen["query_box"] is None
+
+
+def test_cli_reads_yaml_with_the_defaults_of_locate(tmp_path, monkeypatch, capsys):
+    from egoloc.locate.config import default_pipeline
+
+    repo = Path(__file__).resolve().parents[1]
+    seen = _handed_to_locate(
+        monkeypatch, capsys, "--config", repo / "configs" / "locate.yaml", "--video", "v.mp4",
+        "--query", "k.jpg",
+    )  # fmt: skip
+    assert seen["config"] == LocateConfig()  # configs/locate.yaml spells out the defaults
+    # a partial section keeps the defaults of locate's pipeline for the rest
+    (tmp_path / "mine.yaml").write_text(
+        "device: cuda\npipeline:\n  localization:\n    method: backproject\n"
+    )
+    seen = _handed_to_locate(
+        monkeypatch, capsys, "--config", tmp_path / "mine.yaml", "--video", "v.mp4", "--query",
+        "k.jpg",
+    )  # fmt: skip
+    config = seen["config"]
+    assert config.device == "cuda" and config.pipeline.localization.method == "backproject"
+    assert config.pipeline.peaks == default_pipeline().peaks
+
+
+def test_cli_help_lists_the_pipeline_section(capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["locate", "--help"])
+    text = capsys.readouterr().out
+    assert e.value.code == 0 and "egoloc locate" in text
+    assert "--pipeline.peaks.score_threshold" in text and "--query_box" in text
 
 
 # ------------------------------------------------------------------------------ end to end
@@ -395,8 +496,9 @@ def synthetic_case(tmp_path_factory):
     """A synthetic clip encoded as an mp4, the photo of one queried object (its visual crop),
     the truth (the object's centre in the query camera's frame, the true poses) and one output
     folder shared by the tests, so the clip is decoded and reconstructed once."""
-    from egoloc.data.ego4d import load_vq2d
-    from egoloc.data.synthetic.export import WorldSettings, generate_world
+    from egoloc.data.ego4d.vq2d import load_vq2d
+    from egoloc.data.synthetic.export import generate_world
+    from egoloc.data.synthetic.settings import WorldSettings
     from egoloc.data.synthetic.truth import load_clip_truth, query_object
     from egoloc.geometry.localize import to_camera_frame
 
@@ -424,7 +526,7 @@ def _random_model(bias: float = 0.0):
     model has learnt. A very negative ``bias`` makes a head that recognises nothing."""
     import torch
 
-    from egoloc.locate import ModelInfo
+    from egoloc.locate.answer import ModelInfo
     from egoloc.models.detector import DetectorConfig, FrozenDetector
     from egoloc.models.module import CropConfig, RetrievalModel
     from egoloc.models.siamese import HeadConfig, SiameseHead
@@ -467,7 +569,7 @@ def test_every_stage_runs_on_a_synthetic_video(synthetic_case):
         "report",
     ]
     # self-calibration found the synthetic camera's focal length
-    from egoloc.geometry.clip_poses import ClipPoses
+    from egoloc.geometry.sfm.record import ClipPoses
 
     poses = ClipPoses.load(out / "work" / "sfm")
     assert poses.posed.mean() > 0.9
@@ -517,8 +619,8 @@ def test_the_shipped_model_finds_the_object_of_a_synthetic_video(synthetic_case,
     """With the shipped synthetic model the answer is compared with the truth up to the
     reconstruction's scale: within 10 degrees, and within 30 % of the distance once scaled."""
     from egoloc.data.synthetic.truth import centre_errors
-    from egoloc.geometry.clip_poses import ClipPoses
-    from egoloc.report import MARKER_COLORS, read_ply
+    from egoloc.geometry.sfm.record import ClipPoses
+    from egoloc.report.ply import MARKER_COLORS, read_ply
 
     case = synthetic_case
     out, query = case["out"], case["query"]

@@ -6,23 +6,17 @@ import numpy as np
 import pytest
 
 from egoloc.errors import InputError
-from egoloc.geometry.pose import look_at, rotation_about_axis, transform_points
-from egoloc.report import (
+from egoloc.geometry.pose import estimate_up, look_at, rotation_about_axis, transform_points
+from egoloc.report.figures import MapFrame, save_figure, topdown_figure, unit_label
+from egoloc.report.images import draw_box, fit_image, save_image
+from egoloc.report.page import ReportPage
+from egoloc.report.ply import (
     MARKER_COLORS,
-    MapFrame,
-    ReportPage,
-    draw_box,
-    estimate_up,
-    fit_image,
     polyline_points,
     read_ply,
-    save_figure,
-    save_image,
     scene_cloud,
     sparse_point_colors,
     sphere_points,
-    topdown_figure,
-    unit_label,
     write_ply,
 )
 

@@ -8,8 +8,9 @@ import pytest
 from egoloc.errors import InputError
 from egoloc.geometry.camera import Camera
 from egoloc.geometry.depth import DepthEstimate
-from egoloc.geometry.pose import Sim3, look_at
-from egoloc.geometry.sfm import ClipPoses
+from egoloc.geometry.pose import look_at
+from egoloc.geometry.sfm.record import ClipPoses
+from egoloc.geometry.sim3 import Sim3
 from egoloc.retrieval.result import QueryResponse, SelectedFrame
 from egoloc.vq3d import LocalizationConfig, localize_query
 

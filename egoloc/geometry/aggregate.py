@@ -21,7 +21,7 @@ from typing import Literal
 import numpy as np
 from numpy.typing import ArrayLike
 
-from egoloc.geometry.pose import as_array
+from egoloc.utils.checks import as_array
 
 logger = logging.getLogger("egoloc.geometry")
 
@@ -59,40 +59,39 @@ def aggregate(
     Raises:
         ValueError: on bad shapes or arguments, no points, or no finite point.
     """
-    points = as_array(points, (3,), "points")
-    if points.ndim != 2:
-        raise ValueError(f"points: expected shape (N, 3), got {points.shape}")
-    n = len(points)
-    scores = np.asarray(scores, dtype=np.float64)
-    if scores.shape != (n,):
-        raise ValueError(f"scores: expected shape ({n},), got {scores.shape}")
-    if frame_numbers is not None:
-        frame_numbers = np.asarray(frame_numbers)
-        if frame_numbers.shape != (n,):
-            raise ValueError(f"frame_numbers: expected shape ({n},), got {frame_numbers.shape}")
+    pts = as_array(points, (3,), "points")
+    if pts.ndim != 2:
+        raise ValueError(f"points: expected shape (N, 3), got {pts.shape}")
+    n = len(pts)
+    w = np.asarray(scores, dtype=np.float64)
+    if w.shape != (n,):
+        raise ValueError(f"scores: expected shape ({n},), got {w.shape}")
+    frames = None if frame_numbers is None else np.asarray(frame_numbers)
+    if frames is not None and frames.shape != (n,):
+        raise ValueError(f"frame_numbers: expected shape ({n},), got {frames.shape}")
     if method not in AGGREGATIONS:
         raise ValueError(f"method: expected one of {', '.join(AGGREGATIONS)}, got {method!r}")
     if not radius > 0:
         raise ValueError(f"radius: expected > 0, got {radius}")
     if n == 0:
         raise ValueError("aggregate: no points")
-    keep = np.all(np.isfinite(points), axis=-1) & np.isfinite(scores)
+    keep = np.all(np.isfinite(pts), axis=-1) & np.isfinite(w)
     if not keep.any():
         raise ValueError(f"aggregate: none of the {n} points is finite")
     if not keep.all():
         logger.debug("aggregate: dropped %d of %d non-finite rows", n - keep.sum(), n)
-        points, scores = points[keep], scores[keep]
-        frame_numbers = None if frame_numbers is None else frame_numbers[keep]
+        pts, w = pts[keep], w[keep]
+        frames = None if frames is None else frames[keep]
 
     if method == "last":
-        if frame_numbers is None:
-            return points[-1].copy()
+        if frames is None:
+            return pts[-1].copy()
         # lexsort: last key is primary; the final index is the latest frame, best score.
-        return points[np.lexsort((scores, frame_numbers))[-1]].copy()
+        return pts[np.lexsort((w, frames))[-1]].copy()
     if method == "mean":
-        return points.mean(axis=0)
+        return pts.mean(axis=0)
     if method == "weighted":
-        return _weighted_mean(points, scores)
-    best = points[np.argmax(scores)]
-    near = np.linalg.norm(points - best, axis=-1) <= radius
-    return _weighted_mean(points[near], scores[near])
+        return _weighted_mean(pts, w)
+    best = pts[np.argmax(w)]
+    near = np.linalg.norm(pts - best, axis=-1) <= radius
+    return _weighted_mean(pts[near], w[near])

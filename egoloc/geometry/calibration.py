@@ -3,11 +3,11 @@
 The sharpness of a frame is the variance of its Laplacian (grey levels 0-255, full
 resolution). The window of ``SfMConfig.calib_num_frames`` contiguous frames (in frame-number
 order) holding the most frames sharper than ``SfMConfig.calib_min_sharpness`` is chosen, and
-its sharp frames are reconstructed (:func:`egoloc.geometry.sfm.reconstruct`, no localisation)
-with a single ``SfMConfig.camera_model`` camera (``RADIAL_FISHEYE`` by default) whose focal
-length and distortion the mapper refines from an initial guess. The refined camera is the
-result. Too few sharp frames, or a model that poses too few of them, is a
-:class:`~egoloc.geometry.sfm.SfMFailure` of the clip.
+its sharp frames are reconstructed (:func:`egoloc.geometry.sfm.reconstruction.reconstruct`,
+no localisation) with a single ``SfMConfig.camera_model`` camera (``RADIAL_FISHEYE`` by
+default) whose focal length and distortion the mapper refines from an initial guess. The
+refined camera is the result. Too few sharp frames, or a model that poses too few of them, is
+a :class:`~egoloc.geometry.sfm.config.SfMFailure` of the clip.
 
 The result is cached in ``work_dir/calibration.json`` with the hash of its settings and inputs.
 """
@@ -22,12 +22,14 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from numpy.typing import ArrayLike
 from tqdm import tqdm
 
 from egoloc.errors import InputError
 from egoloc.geometry.camera import Camera
-from egoloc.geometry.sfm import SfMConfig, SfMFailure, reconstruct
-from egoloc.utils.io import read_json, settings_hash, write_json
+from egoloc.geometry.sfm.config import SfMConfig, SfMFailure
+from egoloc.geometry.sfm.reconstruction import reconstruct
+from egoloc.utils.io import read_json, write_json
 
 log = logging.getLogger("egoloc.calibration")
 
@@ -68,7 +70,7 @@ def frame_sharpness(frames: Sequence[tuple[int, str | os.PathLike[str]]]) -> np.
 
 
 def select_calibration_frames(
-    frame_numbers: Sequence[int], sharpness: Sequence[float], conf: SfMConfig
+    frame_numbers: ArrayLike, sharpness: ArrayLike, conf: SfMConfig
 ) -> list[int]:
     """The sharp frames of the best window of ``conf.calib_num_frames`` contiguous frames.
 
@@ -127,9 +129,7 @@ def calibrate(
     work_dir = Path(work_dir)
     frames = sorted((int(fn), Path(p)) for fn, p in frames)
     calib_conf = dataclasses.replace(conf, localize=False)
-    key = settings_hash(
-        dataclasses.replace(calib_conf, num_threads=0), [(fn, str(p)) for fn, p in frames]
-    )
+    key = calib_conf.fingerprint([(fn, str(p)) for fn, p in frames])
     cache = work_dir / CALIBRATION_JSON
     if cache.is_file():
         try:

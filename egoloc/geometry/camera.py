@@ -34,8 +34,7 @@ import numpy as np
 import pycolmap
 from numpy.typing import ArrayLike
 
-from egoloc.errors import InputError
-from egoloc.geometry.pose import as_array, require_fields
+from egoloc.utils.checks import as_array, build_from_fields
 
 MODELS: dict[str, tuple[str, ...]] = {
     "SIMPLE_PINHOLE": ("f", "cx", "cy"),
@@ -154,11 +153,9 @@ class Camera:
         Raises:
             InputError: when a field is missing or invalid.
         """
-        data = require_fields(data, ("model", "width", "height", "params"), source, "camera")
-        try:
-            return cls(data["model"], data["width"], data["height"], data["params"])
-        except (ValueError, TypeError) as e:
-            raise InputError(source, None, "a valid camera", str(e)) from None
+        return build_from_fields(
+            data, ("model", "width", "height", "params"), source, "camera", cls, "a valid camera"
+        )
 
     # ------------------------------------------------------------------ intrinsics
 
@@ -267,7 +264,7 @@ class Camera:
             xy_d: shape ``(..., 2)``.
 
         Returns:
-            Shape ``(..., 2)``.
+            Shape ``(..., 2)``; NaN where a point has no preimage.
         """
         xy_d = as_array(xy_d, (2,), "xy_d")
         if self.model in ("SIMPLE_PINHOLE", "PINHOLE"):

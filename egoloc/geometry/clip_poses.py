@@ -13,10 +13,10 @@ calibrate, nothing reconstructed, unreadable frames) is saved as a :class:`ClipP
 ``failure`` says why and whose frames all have source ``"none"``; renderings that do not
 register leave the poses in reconstruction units with ``failure`` set. Either way other clips
 are unaffected, and an interrupted run resumes from the steps it finished
-(:class:`egoloc.geometry.sfm.StepLog`).
+(:class:`egoloc.geometry.sfm.steps.StepLog`).
 
-The result type and the settings are re-exported here: ``from egoloc.geometry.clip_poses
-import ClipPoses, SfMConfig, pose_clip``.
+The result is a :class:`egoloc.geometry.sfm.record.ClipPoses`; the settings are an
+:class:`egoloc.geometry.sfm.config.SfMConfig`.
 """
 
 from __future__ import annotations
@@ -32,27 +32,12 @@ from egoloc.errors import InputError
 from egoloc.geometry.calibration import calibrate
 from egoloc.geometry.camera import Camera
 from egoloc.geometry.registration import ReferenceRenderings, register
-from egoloc.geometry.sfm import POSES_JSON, ClipPoses, SfMConfig, SfMFailure, reconstruct
-from egoloc.utils.io import read_json, settings_hash
+from egoloc.geometry.sfm.config import SfMConfig, SfMFailure
+from egoloc.geometry.sfm.reconstruction import reconstruct
+from egoloc.geometry.sfm.record import POSES_JSON, ClipPoses
+from egoloc.utils.io import read_json
 
 log = logging.getLogger("egoloc.poses")
-
-__all__ = ["ClipPoses", "ReferenceRenderings", "SfMConfig", "pose_clip", "pose_settings_hash"]
-
-
-def pose_settings_hash(
-    frames: Sequence[tuple[int, str | os.PathLike[str]]],
-    renderings: ReferenceRenderings | None,
-    conf: SfMConfig,
-    camera: Camera | None,
-) -> str:
-    """The fingerprint a cached result must carry to be reused (threads do not count)."""
-    return settings_hash(
-        dataclasses.replace(conf, num_threads=0),
-        None if camera is None else camera.to_dict(),
-        sorted((int(fn), str(p)) for fn, p in frames),
-        None if renderings is None else renderings.fingerprint(),
-    )
 
 
 def pose_clip(
@@ -77,7 +62,11 @@ def pose_clip(
         The clip's poses (also saved in ``work_dir``); check ``failure`` and ``registered``.
     """
     work_dir = Path(work_dir)
-    key = pose_settings_hash(frames, renderings, conf, camera)
+    key = conf.fingerprint(
+        None if camera is None else camera.to_dict(),
+        sorted((int(fn), str(p)) for fn, p in frames),
+        None if renderings is None else renderings.fingerprint(),
+    )
     cached = work_dir / POSES_JSON
     if not overwrite and cached.is_file():
         try:

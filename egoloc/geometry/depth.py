@@ -17,15 +17,14 @@ Conventions (this module owns them):
 * The SfM observations of a frame are in the pixels of ``clip_poses.camera``; when a frame image
   of another size is given they are rescaled to it before the box test.
 
-Sources (:class:`DepthSource`: ``object_depth(frame_number, box_xyxy, image)``), with the names
-:func:`make_depth_source` knows:
+Sources (:class:`DepthSource`: ``object_depth(frame_number, box_xyxy, image)``) here, the
+pure ones (no network); :class:`egoloc.models.depth_net.NetworkDepth` is the monocular network's,
+and :func:`egoloc.stages.depth.make_depth_source` builds any of them by name:
 
 * ``sfm``: :class:`SfMPointsDepth`, the sparse SfM points observed in the frame inside the box.
-* ``network``: :class:`NetworkDepth`, a monocular metric depth network
-  (:mod:`egoloc.models.depth_net`) on the frame.
 * ``true``: :class:`TrueDepth`, the synthetic world's depth maps (an oracle for ablations).
-* ``noisy:<inner>``: :class:`NoisyDepth`, any of the above with per-frame random scale and
-  shift errors (the paper's robustness study).
+* ``noisy:<inner>``: :class:`NoisyDepth`, any source with per-frame random scale and shift
+  errors (the paper's robustness study).
 * ``random``: :class:`RandomDepth`, a uniform random depth (a lower bound for ablations).
 
 Scale: without a scan to register to, :func:`estimate_scale` measures how many metres one
@@ -37,7 +36,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
-from typing import Any, Protocol, runtime_checkable
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -45,12 +44,10 @@ from tqdm import tqdm
 
 from egoloc.errors import InputError
 from egoloc.geometry.camera import Camera
-from egoloc.geometry.pose import as_array, invert_pose, transform_points
+from egoloc.geometry.pose import invert_pose, transform_points
+from egoloc.utils.checks import as_array
 
 logger = logging.getLogger("egoloc.geometry.depth")
-
-DEPTH_SOURCES = ("network", "sfm", "true", "noisy:<inner>", "random")
-"""The names :func:`make_depth_source` accepts (``<inner>`` is any of the others)."""
 
 _MIN_NOISY_DEPTH = 1e-3  # a noisy depth never goes below this (stays in front of the camera)
 
@@ -98,11 +95,12 @@ class ClipPosesLike(Protocol):
     """The members of the SfM result (``ClipPoses``) the depth stage uses.
 
     Attributes:
-        camera: the camera the observations' pixels refer to (its ``width`` and ``height``).
+        camera: the camera the observations' pixels refer to (its ``width`` and ``height``);
+            ``None`` only when no frame has a pose.
         points3d: (P, 3) sparse points in the SfM world.
     """
 
-    camera: Camera
+    camera: Camera | None
     points3d: np.ndarray
 
     def pose(self, frame_number: int) -> np.ndarray | None:
@@ -185,15 +183,18 @@ def box_pixel_mask(box_xyxy: ArrayLike, shape: tuple[int, int], shrink: float = 
     return mask
 
 
-def _median_depth(values: np.ndarray, min_count: int, source: str) -> DepthEstimate | None:
-    """Median of the valid (finite, > 0) values, or ``None`` with fewer than ``min_count``."""
+def median_depth(values: np.ndarray, min_count: int, source: str) -> DepthEstimate | None:
+    """The median of the valid (finite, > 0) values of ``values`` (N,) as the estimate of
+    ``source``, or ``None`` with fewer than ``min_count`` of them."""
     values = values[np.isfinite(values) & (values > 0)]
     if values.size < max(min_count, 1):
         return None
     return DepthEstimate(float(np.median(values)), int(values.size), source)
 
 
-def _check_depth_map(depth: np.ndarray, image: np.ndarray | None, source: str) -> np.ndarray:
+def check_depth_map(depth: np.ndarray, image: np.ndarray | None, source: str) -> np.ndarray:
+    """``depth`` as an (H, W) float32 map; :class:`InputError` (naming ``source``) when it is not
+    2-D or not of the size of ``image`` (H, W, 3), if given."""
     depth = np.asarray(depth, dtype=np.float32)
     if depth.ndim != 2:
         raise InputError(source, "depth map", "an (H, W) array", depth.shape)
@@ -276,6 +277,7 @@ class SfMPointsDepth:
         if len(z) == 0:
             return None
         camera = self.clip_poses.camera
+        assert camera is not None  # a posed frame has intrinsics
         if image is not None:
             pixels = _scale_pixels(pixels, camera, image.shape[:2])
         longer = max(image.shape[:2]) if image is not None else max(camera.width, camera.height)
@@ -289,44 +291,10 @@ class SfMPointsDepth:
                 & (pixels[:, 1] >= y1)
                 & (pixels[:, 1] <= y2)
             )
-            estimate = _median_depth(z[inside], self.min_points, self.name)
+            estimate = median_depth(z[inside], self.min_points, self.name)
             if estimate is not None:
                 return estimate
         return None
-
-
-class NetworkDepth:
-    """Median of a monocular depth network's map over the central part of the box.
-
-    Args:
-        model: anything with ``predict(image (H, W, 3) uint8, input_size) -> (H, W)`` float
-            depth, e.g. :class:`egoloc.models.depth_net.DepthNet`.
-        shrink: central part of the box used (see :func:`shrink_box`).
-        input_size: the network's input size (see ``DepthNet.predict``); ``None`` = the
-            frame's own size rounded to the patch size.
-    """
-
-    name = "network"
-
-    def __init__(self, model: Any, shrink: float = 0.5, input_size: int | None = None):
-        self.model = model
-        self.shrink = float(shrink)
-        self.input_size = input_size
-
-    def depth_map(self, frame_number: int, image: np.ndarray | None = None) -> np.ndarray:
-        """(H, W) float32 metric depth of the frame (``image`` is required)."""
-        if image is None:
-            raise ValueError(f"the network depth source needs the image of frame {frame_number}")
-        depth = self.model.predict(image, input_size=self.input_size)
-        return _check_depth_map(depth, image, "depth network output")
-
-    def object_depth(
-        self, frame_number: int, box_xyxy: ArrayLike, image: np.ndarray | None = None
-    ) -> DepthEstimate | None:
-        """See :class:`DepthSource` (``image`` is required)."""
-        depth = self.depth_map(frame_number, image)
-        mask = box_pixel_mask(box_xyxy, depth.shape, self.shrink)
-        return _median_depth(depth[mask], 1, self.name)
 
 
 class TrueDepth:
@@ -361,7 +329,7 @@ class TrueDepth:
 
     def depth_map(self, frame_number: int, image: np.ndarray | None = None) -> np.ndarray:
         """(H, W) float32 true depth of the frame (``image`` only checks the size)."""
-        return _check_depth_map(self.depth_fn(frame_number), image, "true depth map")
+        return check_depth_map(self.depth_fn(frame_number), image, "true depth map")
 
     def object_depth(
         self, frame_number: int, box_xyxy: ArrayLike, image: np.ndarray | None = None
@@ -373,11 +341,11 @@ class TrueDepth:
             if ids.shape != depth.shape:
                 raise InputError("object-id map", None, f"shape {depth.shape}", ids.shape)
             mask = box_pixel_mask(box_xyxy, depth.shape) & (ids == self.object_id)
-            estimate = _median_depth(depth[mask], 1, self.name)
+            estimate = median_depth(depth[mask], 1, self.name)
             if estimate is not None:
                 return estimate
         mask = box_pixel_mask(box_xyxy, depth.shape, self.shrink)
-        return _median_depth(depth[mask], 1, self.name)
+        return median_depth(depth[mask], 1, self.name)
 
 
 def _frame_rng(seed: int, frame_number: int) -> np.random.Generator:
@@ -447,79 +415,9 @@ class RandomDepth:
         return DepthEstimate(float(depth), 0, self.name)
 
 
-def _required(ctx: dict[str, Any], key: str, name: str) -> Any:
-    if ctx.get(key) is None:
-        raise InputError("depth source", name, f"the setting '{key}'")
-    return ctx[key]
-
-
-def make_depth_source(name: str, **ctx: Any) -> DepthSource:
-    """Build a depth source by name, picking the settings it needs from ``ctx``.
-
-    Names and their settings (others in ``ctx`` are ignored, so one context serves all):
-
-    * ``"sfm"``: ``clip_poses`` (required), ``min_points`` (3), ``shrink`` (1.0), ``grow``
-      (``(2.0, 3.0)``), ``min_window`` (0.1).
-    * ``"network"``: ``model`` (a loaded network) or ``weights`` (a checkpoint path; default
-      :func:`egoloc.models.depth_net.default_weights_path` of ``arch``) with ``arch``
-      (``"dpt_small"``), ``device`` (``"cpu"``) and ``max_depth``; ``shrink`` (0.5),
-      ``input_size`` (None).
-    * ``"true"``: ``depth_fn`` (required), ``ids_fn`` and ``object_id`` (optional),
-      ``shrink`` (0.5).
-    * ``"noisy:<inner>"``: the inner source's settings plus ``scale_sigma`` and ``shift_sigma``
-      (0.0 each, at least one > 0) and ``seed`` (0).
-    * ``"random"``: ``low`` (0.3), ``high`` (5.0), ``seed`` (0).
-
-    Raises:
-        InputError: an unknown name or a missing required setting.
-    """
-    if name.startswith("noisy:"):
-        inner = make_depth_source(name.split(":", 1)[1], **ctx)
-        scale_sigma = float(ctx.get("scale_sigma", 0.0))
-        shift_sigma = float(ctx.get("shift_sigma", 0.0))
-        if scale_sigma <= 0 and shift_sigma <= 0:
-            raise InputError("depth source", name, "scale_sigma > 0 or shift_sigma > 0")
-        return NoisyDepth(inner, scale_sigma, shift_sigma, int(ctx.get("seed", 0)))
-    if name == "sfm":
-        return SfMPointsDepth(
-            _required(ctx, "clip_poses", name),
-            min_points=int(ctx.get("min_points", 3)),
-            shrink=float(ctx.get("shrink", 1.0)),
-            grow=tuple(ctx.get("grow", (2.0, 3.0))),
-            min_window=float(ctx.get("min_window", 0.1)),
-        )
-    if name == "network":
-        model = ctx.get("model")
-        if model is None:
-            from egoloc.models.depth_net import default_weights_path, load_depth_model
-
-            arch = ctx.get("arch", "dpt_small")
-            model = load_depth_model(
-                ctx.get("weights", default_weights_path(arch)),
-                arch=arch,
-                device=ctx.get("device", "cpu"),
-                max_depth=ctx.get("max_depth"),
-            )
-        return NetworkDepth(
-            model, shrink=float(ctx.get("shrink", 0.5)), input_size=ctx.get("input_size")
-        )
-    if name == "true":
-        return TrueDepth(
-            _required(ctx, "depth_fn", name),
-            ids_fn=ctx.get("ids_fn"),
-            object_id=ctx.get("object_id"),
-            shrink=float(ctx.get("shrink", 0.5)),
-        )
-    if name == "random":
-        return RandomDepth(
-            float(ctx.get("low", 0.3)), float(ctx.get("high", 5.0)), int(ctx.get("seed", 0))
-        )
-    raise InputError("depth source", None, f"one of {', '.join(DEPTH_SOURCES)}", name)
-
-
 def estimate_scale(
     clip_poses: ClipPosesLike,
-    depth_source: DenseDepthSource,
+    depth_source: DepthSource,
     frames: Iterable[tuple[int, np.ndarray | None]],
     min_points: int = 20,
 ) -> tuple[float | None, int]:
@@ -541,10 +439,13 @@ def estimate_scale(
     Returns:
         ``(scale, n)``: metres per reconstruction unit (``metric = scale * sfm``) and the number
         of points it rests on; ``scale`` is ``None`` (with a warning) when ``n < min_points``.
+
+    Raises:
+        ValueError: when ``depth_source`` has no ``depth_map``.
     """
     if not isinstance(depth_source, DenseDepthSource):
         raise ValueError(f"estimate_scale needs a source with depth_map, got {depth_source!r}")
-    ratios = []
+    ratios: list[np.ndarray] = []
     for frame_number, image in tqdm(frames, desc="depth scale", unit="frame", leave=False):
         pixels, z = _point_depths(clip_poses, frame_number)
         if len(z) == 0:
@@ -553,17 +454,18 @@ def estimate_scale(
         if depth is None:
             continue
         h, w = depth.shape
+        assert clip_poses.camera is not None  # a posed frame has intrinsics
         cols, rows = np.floor(_scale_pixels(pixels, clip_poses.camera, (h, w))).T
         ok = (z > 0) & (cols >= 0) & (cols < w) & (rows >= 0) & (rows < h)
         metric = depth[rows[ok].astype(np.int64), cols[ok].astype(np.int64)]
         z = z[ok]
         good = np.isfinite(metric) & (metric > 0)
         ratios.append(metric[good] / z[good])
-    ratios = np.concatenate(ratios) if ratios else np.zeros(0)
-    n = int(ratios.size)
+    joined = np.concatenate(ratios) if ratios else np.zeros(0)
+    n = int(joined.size)
     if n < min_points:
         logger.warning("depth scale: only %d valid points (need %d): no scale", n, min_points)
         return None, n
-    scale = float(np.median(ratios))
+    scale = float(np.median(joined))
     logger.info("depth scale: %.4g metres per reconstruction unit from %d points", scale, n)
     return scale, n

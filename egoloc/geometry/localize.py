@@ -16,7 +16,8 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from egoloc.geometry.camera import Camera
-from egoloc.geometry.pose import as_array, invert_pose, transform_points
+from egoloc.geometry.pose import invert_pose, transform_points
+from egoloc.utils.checks import as_array
 
 _GN_ITERS = 10
 

@@ -1,16 +1,17 @@
 """Registration of a clip's reconstruction to the scan frame through reference renderings.
 
 A scan comes with renderings of known camera centres (``name X Y Z`` lines, scan frame,
-metres; :func:`egoloc.data.ego4d.load_renderings`). Each rendering is matched to the clip's
-posed frames (:func:`egoloc.geometry.sfm.match_to_keyframes`) and localised in each model of
-the reconstruction like an unregistered frame (:func:`egoloc.geometry.sfm.localize_images`:
-its matches to posed frames give 2D-3D correspondences; the focal length is estimated when the
-renderings' intrinsics are unknown). A robust Sim3 from the localised centres to the given
-ones (RANSAC, ``SfMConfig.reg_max_error`` metres) then maps poses and points to the scan
-frame; the residual is the RMS distance over its inliers. A model of the clip registered by
-fewer than ``SfMConfig.reg_min_renderings`` renderings is not registered: when no model is,
-the clip's registration fails (its poses stay in reconstruction units, ``failure`` says why);
-when another model is, its frames lose their poses (they are in no common frame).
+metres; :func:`egoloc.data.ego4d.renderings.load_renderings`). Each rendering is matched to
+the clip's posed frames (:func:`egoloc.geometry.sfm.matching.match_to_keyframes`) and localised
+in each model of the reconstruction like an unregistered frame
+(:func:`egoloc.geometry.sfm.localization.localize_images`: its matches to posed frames give
+2D-3D correspondences; the focal length is estimated when the renderings' intrinsics are
+unknown). A robust Sim3 from the localised centres to the given ones (RANSAC,
+``SfMConfig.reg_max_error`` metres) then maps poses and points to the scan frame; the residual
+is the RMS distance over its inliers. A model of the clip registered by fewer than
+``SfMConfig.reg_min_renderings`` renderings is not registered: when no model is, the clip's
+registration fails (its poses stay in reconstruction units, ``failure`` says why); when
+another model is, its frames lose their poses (they are in no common frame).
 
 Rendering images appear in the clip's database as ``renderings/<name>``.
 """
@@ -28,22 +29,20 @@ from typing import Any
 
 import numpy as np
 
-from egoloc.data.ego4d import load_renderings
 from egoloc.geometry.camera import Camera
-from egoloc.geometry.pose import Sim3, estimate_sim3_ransac
-from egoloc.geometry.sfm import (
-    ClipPoses,
-    Localization,
-    SfMConfig,
-    extract_features,
+from egoloc.geometry.sfm.config import SfMConfig
+from egoloc.geometry.sfm.database import (
     frame_images,
     image_ids_by_name,
     image_size,
     link_images,
-    localize_images,
-    match_to_keyframes,
     open_database,
 )
+from egoloc.geometry.sfm.features import extract_features
+from egoloc.geometry.sfm.localization import Localization, localize_images
+from egoloc.geometry.sfm.matching import match_to_keyframes
+from egoloc.geometry.sfm.record import ClipPoses
+from egoloc.geometry.sim3 import Sim3, estimate_sim3_ransac
 
 log = logging.getLogger("egoloc.registration")
 
@@ -56,23 +55,14 @@ class ReferenceRenderings:
 
     Attributes:
         images_dir: the folder of the rendering images.
-        centres: ``(image name, camera centre (3,))`` in the scan frame, metres.
+        centres: ``(image name, camera centre (3,))`` in the scan frame, metres (a list as
+            :func:`egoloc.data.ego4d.renderings.load_renderings` reads it).
         camera: the renderings' intrinsics, if known (else their focal length is estimated).
     """
 
     images_dir: Path
     centres: tuple[tuple[str, np.ndarray], ...]
     camera: Camera | None = None
-
-    @classmethod
-    def load(
-        cls,
-        list_path: str | os.PathLike[str],
-        images_dir: str | os.PathLike[str],
-        camera: Camera | None = None,
-    ) -> ReferenceRenderings:
-        """Read a ``name X Y Z`` list (:func:`egoloc.data.ego4d.load_renderings`)."""
-        return cls(Path(images_dir), tuple(load_renderings(list_path)), camera)
 
     def fingerprint(self) -> list[Any]:
         """What the registration depends on, for settings hashes."""
@@ -195,21 +185,21 @@ def apply_registration(poses: ClipPoses, registrations: Sequence[Registration]) 
     Returns:
         The new poses (``units="metres"``), or ``poses`` unchanged when none registered.
     """
-    done = [r for r in registrations if r.sim3 is not None]
+    done = [(r, r.sim3) for r in registrations if r.sim3 is not None]
     if not done:
         return poses
     T = poses.T_world_cam.copy()
     pts = poses.points3d.copy()
     keep = np.zeros(len(T), dtype=bool)
-    for r in done:
+    for r, sim3 in done:
         rows = poses.model_id == r.model_id
-        T[rows] = r.sim3.apply_pose(T[rows])
+        T[rows] = sim3.apply_pose(T[rows])
         keep |= rows
         prow = poses.point_model_id == r.model_id
-        pts[prow] = r.sim3.apply(pts[prow])
+        pts[prow] = sim3.apply(pts[prow])
     dropped = poses.posed & ~keep
-    counts = np.array([np.sum(poses.model_id == r.model_id) for r in done])
-    main = done[int(np.argmax(counts))]
+    counts = np.array([np.sum(poses.model_id == r.model_id) for r, _ in done])
+    main, main_sim3 = done[int(np.argmax(counts))]
     if dropped.any():
         log.warning(
             "%d posed frames dropped: their model did not register to the scan", int(dropped.sum())
@@ -218,7 +208,7 @@ def apply_registration(poses: ClipPoses, registrations: Sequence[Registration]) 
         poses,
         T_world_cam=T,
         points3d=pts,
-        sim3=main.sim3,
+        sim3=main_sim3,
         sim3_residual=main.residual,
         units="metres",
     )
@@ -234,7 +224,8 @@ def register(
     """Register a clip's reconstruction to the scan frame with reference renderings.
 
     Args:
-        poses: the clip's poses in reconstruction units (:func:`egoloc.geometry.sfm.reconstruct`).
+        poses: the clip's poses in reconstruction units
+            (:func:`egoloc.geometry.sfm.reconstruction.reconstruct`).
         renderings: the scan's reference renderings.
         work_dir: the clip's SfM folder (its ``database.db`` and ``images/``).
         conf: settings (``reg_*``, features, matching, localisation thresholds).
@@ -273,7 +264,8 @@ def register(
     ids = image_ids_by_name(db_path)
     frames = {fn: image_id for fn, (image_id, _) in frame_images(db_path).items()}
     by_id = {ids[n]: n for n in names}
-    registrations, localized = [], set()
+    registrations: list[Registration] = []
+    localized: set[int] = set()
     for model in np.unique(poses.model_id[poses.model_id >= 0]):
         found: dict[int, Localization] = localize_images(
             db_path,
@@ -325,6 +317,7 @@ def register(
             t,
         )
     out = apply_registration(poses, registrations)
+    assert out.sim3 is not None  # a model registered
     log.info(
         "registered: %d renderings localised, residual %.3f m, scale %.4f",
         len(localized),

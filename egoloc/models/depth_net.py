@@ -33,6 +33,9 @@ architecture; it has not been checked against the real checkpoint files, which c
 downloaded on the machines the project is built on: a mismatch shows up as an
 :class:`~egoloc.errors.InputError` listing the missing and unexpected keys.
 
+As a depth source of the pipeline (:class:`egoloc.geometry.depth.DepthSource`),
+:class:`NetworkDepth` takes the median of the network's map over the central part of a box.
+
 The paper's own network (DPT-Hybrid, Ranftl et al. 2021) predicts relative inverse depth and
 has a different key layout; it is not supported.
 
@@ -48,15 +51,18 @@ import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
 import timm
 import torch
 import torch.nn.functional as F
+from numpy.typing import ArrayLike
 from torch import nn
 
 from egoloc.errors import InputError
+from egoloc.geometry.depth import DepthEstimate, box_pixel_mask, check_depth_map, median_depth
 
 logger = logging.getLogger("egoloc.models.depth_net")
 
@@ -165,6 +171,31 @@ class _FusionBlock(nn.Module):
         return self.out_conv(path)
 
 
+class _Scratch(nn.Module):
+    """The head's fusion part, named as in Depth Anything V2's checkpoints (``scratch.*``):
+    a 3x3 projection of each reassembled map to ``features`` channels, four fusion blocks and
+    the two output convolutions."""
+
+    def __init__(self, features: int, out_channels: tuple[int, ...]) -> None:
+        super().__init__()
+        c = out_channels
+        self.layer1_rn = nn.Conv2d(c[0], features, 3, padding=1, bias=False)
+        self.layer2_rn = nn.Conv2d(c[1], features, 3, padding=1, bias=False)
+        self.layer3_rn = nn.Conv2d(c[2], features, 3, padding=1, bias=False)
+        self.layer4_rn = nn.Conv2d(c[3], features, 3, padding=1, bias=False)
+        self.refinenet1 = _FusionBlock(features)
+        self.refinenet2 = _FusionBlock(features)
+        self.refinenet3 = _FusionBlock(features)
+        self.refinenet4 = _FusionBlock(features)
+        self.output_conv1 = nn.Conv2d(features, features // 2, 3, padding=1)
+        self.output_conv2 = nn.Sequential(
+            nn.Conv2d(features // 2, 32, 3, padding=1),
+            nn.ReLU(),
+            nn.Conv2d(32, 1, 1),
+            nn.Sigmoid(),
+        )
+
+
 class _DPTHead(nn.Module):
     """Reassemble four token maps at strides 4/8/16/32 of the patch grid, fuse, regress depth."""
 
@@ -180,19 +211,7 @@ class _DPTHead(nn.Module):
                 nn.Conv2d(c[3], c[3], kernel_size=3, stride=2, padding=1),
             ]
         )
-        scratch = nn.Module()
-        for i, ch in enumerate(c, start=1):
-            scratch.add_module(f"layer{i}_rn", nn.Conv2d(ch, features, 3, padding=1, bias=False))
-        for i in range(1, 5):
-            scratch.add_module(f"refinenet{i}", _FusionBlock(features))
-        scratch.output_conv1 = nn.Conv2d(features, features // 2, 3, padding=1)
-        scratch.output_conv2 = nn.Sequential(
-            nn.Conv2d(features // 2, 32, 3, padding=1),
-            nn.ReLU(),
-            nn.Conv2d(32, 1, 1),
-            nn.Sigmoid(),
-        )
-        self.scratch = scratch
+        self.scratch = _Scratch(features, c)
 
     def forward(self, tokens: list[torch.Tensor], grid: tuple[int, int]) -> torch.Tensor:
         """``tokens``: four (B, N, D) patch-token maps of an (gh, gw) grid, N = gh * gw.
@@ -206,7 +225,8 @@ class _DPTHead(nn.Module):
             x = t.transpose(1, 2).reshape(t.shape[0], t.shape[2], gh, gw)
             maps.append(self.resize_layers[i](self.projects[i](x)))
         s = self.scratch
-        l1, l2, l3, l4 = (getattr(s, f"layer{i + 1}_rn")(m) for i, m in enumerate(maps))
+        rn = (s.layer1_rn, s.layer2_rn, s.layer3_rn, s.layer4_rn)
+        l1, l2, l3, l4 = (layer(m) for layer, m in zip(rn, maps, strict=True))
         path = s.refinenet4(l4, size=l3.shape[2:])
         path = s.refinenet3(path, l3, size=l2.shape[2:])
         path = s.refinenet2(path, l2, size=l1.shape[2:])
@@ -301,6 +321,40 @@ class DepthNet(nn.Module):
         depth = self(batch)[:, None]
         depth = F.interpolate(depth, size=(h, w), mode="bilinear", align_corners=True)
         return depth[0, 0].float().cpu().numpy()
+
+
+class NetworkDepth:
+    """Median of a monocular depth network's map over the central part of the box.
+
+    Args:
+        model: anything with ``predict(image (H, W, 3) uint8, input_size) -> (H, W)`` float
+            depth, e.g. :class:`DepthNet`.
+        shrink: central part of the box used (see :func:`egoloc.geometry.depth.shrink_box`).
+        input_size: the network's input size (see :meth:`DepthNet.predict`); ``None`` = the
+            frame's own size rounded to the patch size.
+    """
+
+    name = "network"
+
+    def __init__(self, model: Any, shrink: float = 0.5, input_size: int | None = None):
+        self.model = model
+        self.shrink = float(shrink)
+        self.input_size = input_size
+
+    def depth_map(self, frame_number: int, image: np.ndarray | None = None) -> np.ndarray:
+        """(H, W) float32 metric depth of the frame (``image`` is required)."""
+        if image is None:
+            raise ValueError(f"the network depth source needs the image of frame {frame_number}")
+        depth = self.model.predict(image, input_size=self.input_size)
+        return check_depth_map(depth, image, "depth network output")
+
+    def object_depth(
+        self, frame_number: int, box_xyxy: ArrayLike, image: np.ndarray | None = None
+    ) -> DepthEstimate | None:
+        """See :class:`egoloc.geometry.depth.DepthSource` (``image`` is required)."""
+        depth = self.depth_map(frame_number, image)
+        mask = box_pixel_mask(box_xyxy, depth.shape, self.shrink)
+        return median_depth(depth[mask], 1, self.name)
 
 
 def network_input_size(height: int, width: int, input_size: int | None) -> tuple[int, int]:

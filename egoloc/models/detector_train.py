@@ -32,6 +32,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -42,8 +43,8 @@ from torchvision.models.detection.image_list import ImageList
 from torchvision.ops import box_iou
 from tqdm import tqdm
 
+from egoloc.data.images import CropAugment, augment_crop, image_to_tensor
 from egoloc.data.manifest import Manifest
-from egoloc.data.vq2d import CropAugment, augment_crop, image_to_tensor
 from egoloc.errors import InputError
 from egoloc.models.detector import (
     CHECKPOINT_FORMAT,
@@ -169,8 +170,8 @@ def _sample(
         boxes = np.stack([c - boxes[:, 2], boxes[:, 1], c - boxes[:, 0], boxes[:, 3]], axis=1)
     tensor = image_to_tensor(np.ascontiguousarray(image))
     tensor = (tensor * (1 + cfg.brightness * rng.uniform(-1, 1))).clamp_(0, 1)
-    boxes = torch.from_numpy(boxes.reshape(-1, 4).astype(np.float32))
-    return tensor, boxes, torch.from_numpy(frame.ids[keep])
+    box_tensor = torch.from_numpy(boxes.reshape(-1, 4).astype(np.float32))
+    return tensor, box_tensor, torch.from_numpy(frame.ids[keep])
 
 
 def _crop_views(
@@ -326,19 +327,27 @@ def configs_from_yaml(path: str | Path) -> tuple[DetectorConfig, CropConfig]:
     except yaml.YAMLError as e:
         raise InputError(path, None, "valid YAML", str(e)) from None
     model = (data or {}).get("model", {})
-    out = []
-    for key, cls in (("detector", DetectorConfig), ("crop", CropConfig)):
-        section = model.get(key, {})
-        if not isinstance(section, dict):
-            raise InputError(path, f"model.{key}", "a mapping of settings", section)
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(section) - names)
-        if unknown:
-            raise InputError(path, f"model.{key}.{unknown[0]}", f"one of {sorted(names)}")
-        out.append(cls(**section))
-    detector, crop = out
+    detector = DetectorConfig(**_section(path, model, "detector", DetectorConfig))
+    crop = CropConfig(**_section(path, model, "crop", CropConfig))
     detector.weights = None
     return detector, crop
+
+
+def _section(
+    path: str | Path,
+    model: dict[str, Any],
+    key: str,
+    cls: type[DetectorConfig] | type[CropConfig],
+) -> dict[str, Any]:
+    """The settings of ``model.<key>``, checked against the fields of ``cls``."""
+    section = model.get(key, {})
+    if not isinstance(section, dict):
+        raise InputError(path, f"model.{key}", "a mapping of settings", section)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(section) - names)
+    if unknown:
+        raise InputError(path, f"model.{key}.{unknown[0]}", f"one of {sorted(names)}")
+    return section
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

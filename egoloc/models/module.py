@@ -26,14 +26,15 @@ import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch
 from lightning import LightningModule
+from lightning.pytorch.utilities.types import OptimizerLRSchedulerConfig
 from torch import Tensor, nn
 
-from egoloc.data.vq2d import prepare_crop
+from egoloc.data.images import prepare_crop
 from egoloc.errors import InputError
 from egoloc.models.detector import ASSETS_DIR, DetectorConfig, FrozenDetector, read_checkpoint
 from egoloc.models.labels import (
@@ -60,7 +61,7 @@ HPARAM_SECTIONS = ("detector", "head", "crop", "loss", "optim", "score")
 
 @dataclass
 class CropConfig:
-    """Visual crop preprocessing (:func:`egoloc.data.vq2d.prepare_crop`).
+    """Visual crop preprocessing (:func:`egoloc.data.images.prepare_crop`).
 
     Args:
         context: pixels added around the box (the paper: 16).
@@ -385,9 +386,10 @@ class SiameseModule(LightningModule):
         self._log_epoch_metrics("test")
 
     # ------------------------------------------------------------------ optimisation
-    def configure_optimizers(self) -> dict[str, Any]:
+    def configure_optimizers(self) -> OptimizerLRSchedulerConfig:
         o = self.optim
         params = [p for p in self.head.parameters() if p.requires_grad]
+        opt: torch.optim.Optimizer
         if o.name == "sgd":
             opt = torch.optim.SGD(params, lr=o.lr, momentum=o.momentum, weight_decay=o.weight_decay)
         else:
@@ -427,10 +429,13 @@ class SiameseModule(LightningModule):
 def _gather_flat(module: LightningModule, values: Tensor) -> Tensor:
     """Concatenate a 1-D tensor of every process (lengths may differ)."""
     n = int(values.numel())
-    sizes = module.all_gather(torch.tensor(n, device=module.device)).flatten().tolist()
+    # all_gather of a tensor is a tensor (Lightning's signature covers collections too)
+    sizes = (
+        cast(Tensor, module.all_gather(torch.tensor(n, device=module.device))).flatten().tolist()
+    )
     padded = torch.zeros(max(sizes), dtype=values.dtype, device=module.device)
     padded[:n] = values.to(module.device)
-    gathered = module.all_gather(padded).reshape(len(sizes), -1)
+    gathered = cast(Tensor, module.all_gather(padded)).reshape(len(sizes), -1)
     return torch.cat([row[:s] for row, s in zip(gathered, sizes, strict=True)]).cpu()
 
 

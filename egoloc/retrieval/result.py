@@ -32,13 +32,14 @@ from __future__ import annotations
 import dataclasses
 import logging
 import os
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
 
-from egoloc.data.ego4d import VQ2DQuery
+from egoloc.data.ego4d.vq2d import VQ2DQuery
 from egoloc.errors import InputError
 from egoloc.retrieval.peaks import PeakConfig, select_frames
 from egoloc.utils.io import read_json, write_json
@@ -59,6 +60,12 @@ class SelectedFrame(NamedTuple):
     frame: int
     box: tuple[float, float, float, float]
     score: float
+
+
+def _box4(values: Iterable[float]) -> tuple[float, float, float, float]:
+    """Four numbers ``x1, y1, x2, y2`` as floats."""
+    x1, y1, x2, y2 = (float(v) for v in values)
+    return x1, y1, x2, y2
 
 
 @dataclass(frozen=True)
@@ -180,7 +187,7 @@ class QueryResponse:
         selected = [
             SelectedFrame(
                 int(self.frames[i]),
-                tuple(float(v) for v in boxes[i]),
+                _box4(boxes[i]),
                 float(self.scores[i]),
             )
             for i in picked[has_box]
@@ -243,7 +250,7 @@ class QueryResponse:
             selected.append(
                 SelectedFrame(
                     need(s, "frame", int, "a frame number", at),
-                    tuple(float(v) for v in box),
+                    _box4(box),
                     float(need(s, "score", (int, float), "a score", at)),
                 )
             )
@@ -312,3 +319,23 @@ def true_track(query: VQ2DQuery) -> tuple[np.ndarray | None, np.ndarray | None]:
         return None, None
     frames = np.array([b.frame_number for b in query.response_track], dtype=np.int64)
     return frames, np.stack([b.xyxy for b in query.response_track]).astype(np.float64)
+
+
+def select_responses(
+    scored: Sequence[QueryResponse], queries: Sequence[VQ2DQuery], peaks: PeakConfig
+) -> list[QueryResponse]:
+    """The selection stage: each query's response frames chosen from its score signal.
+
+    Args:
+        scored: the queries' score signals (``scored[i]`` is the signal of ``queries[i]``).
+        queries: the queries; the oracle strategies are given their true tracks.
+        peaks: the peak and selection settings.
+
+    Returns:
+        The signals with their ``selected`` frames, in the order of ``queries``.
+    """
+    out = []
+    for query, response in zip(queries, scored, strict=True):
+        frames, boxes = true_track(query)
+        out.append(response.select(peaks, true_frames=frames, true_boxes=boxes))
+    return out

@@ -18,12 +18,13 @@ from typing import TYPE_CHECKING
 
 from tqdm.auto import tqdm
 
-from egoloc.data.ego4d import QueryKey, load_vq2d
+from egoloc.data.ego4d.records import QueryKey
+from egoloc.data.ego4d.vq2d import load_vq2d
 from egoloc.data.manifest import Manifest
 from egoloc.errors import InputError
 from egoloc.retrieval.peaks import ORACLES, STRATEGIES, PeakConfig
 from egoloc.retrieval.plot import save_score_plot
-from egoloc.retrieval.result import QueryResponse, VQ2DResult, true_track
+from egoloc.retrieval.result import QueryResponse, VQ2DResult, select_responses, true_track
 from egoloc.retrieval.scoring import ScoringConfig, model_identity, score_clip
 
 if TYPE_CHECKING:  # importing it would pull in Lightning
@@ -86,13 +87,12 @@ def retrieve_dataset(
             cache_dir=work_dir,
             model_id=model_id,
         )
-        for q, r in zip(clip_queries, responses, strict=True):
-            track, track_boxes = true_track(q)
-            chosen = r.select(peaks, true_frames=track, true_boxes=track_boxes)
+        selected = select_responses(responses, clip_queries, peaks)
+        for q, chosen in zip(clip_queries, selected, strict=True):
             by_key[q.key] = chosen
             if plots_dir is not None:
                 name = f"{q.key.clip_uid}_{q.key.annotation_index}_{q.key.qset_id}.png"
-                save_score_plot(chosen, Path(plots_dir) / name, peaks, true_frames=track)
+                save_score_plot(chosen, Path(plots_dir) / name, peaks, true_frames=true_track(q)[0])
     ordered = [by_key[q.key] for q in vq2d.queries if q.key in by_key]
     settings = {
         "dataset": str(manifest.root),

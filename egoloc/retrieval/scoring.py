@@ -38,9 +38,10 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 from tqdm.auto import tqdm
 
-from egoloc.data.ego4d import QueryKey, VQ2DQuery
+from egoloc.data.ego4d.records import QueryKey
+from egoloc.data.ego4d.vq2d import VQ2DQuery
 from egoloc.data.frames import FrameSource
-from egoloc.data.vq2d import image_to_tensor, scaled_box
+from egoloc.data.images import image_to_tensor, scaled_box
 from egoloc.errors import InputError
 from egoloc.retrieval.result import QueryResponse
 from egoloc.utils.io import atomic_path, settings_hash
@@ -172,7 +173,9 @@ def _cache_key(
 ) -> str:
     def photo_id(key: QueryKey) -> str | None:
         photo = crops.get(key)
-        return None if photo is None else hashlib.sha256(np.ascontiguousarray(photo)).hexdigest()
+        return (
+            None if photo is None else hashlib.sha256(np.ascontiguousarray(photo).data).hexdigest()
+        )
 
     described = [
         (
@@ -249,8 +252,8 @@ def score_clip(
     if device is not None:
         model.to(device)
     model.eval()
-    crops = dict(crops or {})
-    prepared = [_prepare_query(model, source, q, crops.get(q.key)) for q in queries]
+    photos = dict(crops or {})
+    prepared = [_prepare_query(model, source, q, photos.get(q.key)) for q in queries]
     for p in prepared:
         if p.note:
             log.warning("%s: %s", p.query.key, p.note)
@@ -263,10 +266,11 @@ def score_clip(
     boxes = np.full((*shape, 4), np.nan, dtype=np.float32)
     skipped = np.zeros(frames.size, dtype=bool)
     done = 0
-    cache = key = None
+    cache: Path | None = None
+    key = ""
     if cache_dir is not None and frames.size:
         cache = Path(cache_dir) / clip_uid / CACHE_NAME
-        key = _cache_key(model_id or model_identity(model), queries, frames, crops)
+        key = _cache_key(model_id or model_identity(model), queries, frames, photos)
         cached = _load_cache(cache, key, shape)
         if cached is not None:
             done = int(cached["done"])
@@ -275,8 +279,8 @@ def score_clip(
     if done < frames.size:
         weights = next(model.parameters())
         with torch.inference_mode():
-            crops = torch.stack([prepared[i].crop for i in active]).to(weights)
-            q_emb = model.embed_crops(crops)
+            crop_batch = torch.stack([prepared[i].crop for i in active]).to(weights)
+            q_emb = model.embed_crops(crop_batch)
         loader = DataLoader(
             _ClipFrames(source, clip_uid, frames[done:].tolist()),
             batch_size=config.batch_size,

@@ -10,27 +10,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from egoloc.data.ego4d import (
+from egoloc.data.ego4d.intrinsics import FisheyeIntrinsics, load_intrinsics, write_intrinsics
+from egoloc.data.ego4d.mapping import link_vq3d_to_vq2d, load_mapping, write_mapping
+from egoloc.data.ego4d.predictions import (
     PREDICTION_KEYS,
-    Box3D,
-    FisheyeIntrinsics,
-    FrameBox,
     Prediction,
-    QueryKey,
-    VQ3DQuery,
     fill_vq3d_template,
-    link_vq3d_to_vq2d,
-    load_intrinsics,
-    load_mapping,
     load_predictions,
-    load_renderings,
-    load_vq2d,
-    load_vq3d,
-    write_intrinsics,
-    write_renderings,
-    write_vq2d,
-    write_vq3d,
 )
+from egoloc.data.ego4d.records import ClipInfo, FrameBox, QueryKey
+from egoloc.data.ego4d.renderings import load_renderings, write_renderings
+from egoloc.data.ego4d.vq2d import VQ2DQuery, load_vq2d, write_vq2d
+from egoloc.data.ego4d.vq3d import Box3D, VQ3DQuery, load_vq3d, write_vq3d
 from egoloc.errors import InputError
 from egoloc.geometry.camera import Camera
 
@@ -225,6 +216,52 @@ def test_missing_link_names_the_query(ego4d_dir: Path) -> None:
     with pytest.raises(InputError, match=key.clip_uid) as e:
         link_vq3d_to_vq2d(vq3d, vq2d, mapping)
     assert "mapping" in str(e.value)
+
+
+def test_mapping_write_read_round_trip(ego4d_dir: Path, tmp_path: Path) -> None:
+    vq3d, mapping = load_vq3d(ego4d_dir / VQ3D), load_mapping(ego4d_dir / MAPPING)
+    out = tmp_path / "mapping.json"
+    write_mapping(out, mapping, vq3d.clips)
+    assert load_mapping(out) == mapping
+    # the real file again: every annotation index of every clip, {} for placeholders
+    assert json.loads(out.read_text()) == json.loads((ego4d_dir / MAPPING).read_text())
+    key = next(iter(mapping))
+    with pytest.raises(InputError, match="same clip"):
+        write_mapping(tmp_path / "x.json", {key: QueryKey("other", 0, "1")}, vq3d.clips)
+    with pytest.raises(InputError, match="one of the clips"):
+        write_mapping(tmp_path / "x.json", {key: key}, {})
+
+
+def test_writers_add_the_keys_they_are_given(tmp_path: Path) -> None:
+    crop = FrameBox(3, 10.0, 10.0, 20.0, 30.0, original_width=64, original_height=48)
+    key = QueryKey("clip", 0, "1")
+    clips = {
+        "clip": ClipInfo("clip", "video", fps=5.0, extra={"annotation_complete": True}),
+        "empty": ClipInfo("empty", "video"),
+    }
+    q2 = VQ2DQuery(key, "video", 5, crop, (crop,), "cup", extra={"errors": [], "x": 1})
+    header = {"version": "1", "date": "230101", "description": "d"}
+    write_vq2d(tmp_path / "2d.json", [q2], clips, "val", header, {"warnings": []})
+    raw = json.loads((tmp_path / "2d.json").read_text())
+    assert {k: raw[k] for k in header} == header
+    clip = raw["videos"][0]["clips"][0]
+    assert clip["annotation_complete"] is True and raw["videos"][0]["clips"][1]["annotations"] == []
+    assert clip["annotations"][0]["warnings"] == []
+    assert {"errors": [], "x": 1}.items() <= clip["annotations"][0]["query_sets"]["1"].items()
+    back = load_vq2d(tmp_path / "2d.json")
+    assert back.queries == [q2] and list(back.clips) == ["clip", "empty"]
+    # VQ3D: the given clips, those without queries and trailing placeholders included
+    q3 = VQ3DQuery(QueryKey("clip", 1, "1"), "video", "scan")
+    clips3 = {
+        "clip": ClipInfo("clip", "video", n_annotations=3, scan_uid="scan"),
+        "empty": ClipInfo("empty", "video", scan_uid="scan"),
+    }
+    write_vq3d(tmp_path / "3d.json", [q3], "val", clips=clips3, header={"version": "1.0"})
+    back3 = load_vq3d(tmp_path / "3d.json")
+    assert back3.raw["version"] == "1.0" and list(back3.clips) == ["clip", "empty"]
+    assert back3.clips["clip"].n_annotations == 3 and back3.n_placeholders == 2
+    with pytest.raises(InputError, match="scan_uid"):
+        write_vq3d(tmp_path / "x.json", [q3], "val", clips={"clip": ClipInfo("clip", "video")})
 
 
 # ----------------------------------------------------------------------------- bad input

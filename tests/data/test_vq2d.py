@@ -1,5 +1,5 @@
-"""VQ2D training data: crop preprocessing and augmentation, sample loading and its skipped
-inputs, the Dataset's items, collate and the DataModule."""
+"""VQ2D training samples: sample loading and its skipped inputs, the Dataset's items and
+collate."""
 
 from __future__ import annotations
 
@@ -11,73 +11,14 @@ import numpy as np
 import pytest
 import torch
 
-from egoloc.data.ego4d import ClipInfo, FrameBox, QueryKey, VQ2DQuery, write_vq2d
+from egoloc.data.ego4d.records import ClipInfo, FrameBox, QueryKey
+from egoloc.data.ego4d.vq2d import VQ2DQuery, write_vq2d
 from egoloc.data.frames import FrameSource
-from egoloc.data.vq2d import (
-    CropAugment,
-    VQ2DDataModule,
-    VQ2DSamples,
-    VQ2DSource,
-    augment_crop,
-    collate,
-    image_to_tensor,
-    load_samples,
-    prepare_crop,
-)
+from egoloc.data.images import CropAugment
+from egoloc.data.vq2d import VQ2DSamples, VQ2DSource, collate, load_samples
 from egoloc.errors import InputError
 
 W, H = 64, 48
-
-
-@pytest.fixture()
-def ramp() -> np.ndarray:
-    return (np.arange(H * W * 3) % 251).astype(np.uint8).reshape(H, W, 3)
-
-
-def test_image_to_tensor_round_trip(ramp):
-    t = image_to_tensor(ramp)
-    assert t.shape == (3, H, W) and t.dtype == torch.float32
-    assert np.array_equal((t * 255).round().byte().permute(1, 2, 0).numpy(), ramp)
-    with pytest.raises(ValueError, match="uint8"):
-        image_to_tensor(ramp.astype(np.float32))
-
-
-def test_prepare_crop_copies_the_grown_box(ramp):
-    crop = prepare_crop(ramp, [10, 5, 18, 13], context=0, size=8)
-    assert np.allclose(crop.permute(1, 2, 0).numpy() * 255, ramp[5:13, 10:18], atol=1e-3)
-    crop = prepare_crop(ramp, [10, 5, 18, 13], context=2, size=12)
-    assert np.allclose(crop.permute(1, 2, 0).numpy() * 255, ramp[3:15, 8:20], atol=1e-3)
-    # a non-square box is stretched to the square; a box at the border repeats the border
-    wide = prepare_crop(ramp, [0, 0, 32, 8], context=4, size=16)
-    assert wide.shape == (3, 16, 16) and 0 <= wide.min() and wide.max() <= 1
-
-
-@pytest.mark.parametrize(
-    "box", [[10, 10, 10, 20], [70, 10, 80, 20], [-20, -20, -1, -1], [0, 0, np.nan, 5]]
-)
-def test_bad_crop_boxes_are_refused(ramp, box):
-    with pytest.raises(InputError, match="visual crop"):
-        prepare_crop(ramp, box, context=0, size=8)
-
-
-def test_augment_crop(ramp):
-    box = [10, 5, 30, 25]
-    none = CropAugment(rotation=0, scale=0, shift=0, brightness=0, contrast=0)
-    plain = prepare_crop(ramp, box, 4, 16)
-    torch.testing.assert_close(
-        augment_crop(ramp, box, 4, 16, none, np.random.default_rng(1)), plain
-    )
-    a = augment_crop(ramp, box, 4, 16, CropAugment(), np.random.default_rng(7))
-    b = augment_crop(ramp, box, 4, 16, CropAugment(), np.random.default_rng(7))
-    c = augment_crop(ramp, box, 4, 16, CropAugment(), np.random.default_rng(8))
-    torch.testing.assert_close(a, b)
-    assert not torch.allclose(a, c) and not torch.allclose(a, plain)
-    assert a.shape == (3, 16, 16) and 0 <= a.min() and a.max() <= 1
-    # brightness alone scales the plain crop
-    bright = CropAugment(rotation=0, scale=0, shift=0, brightness=0.5, contrast=0)
-    out = augment_crop(ramp, box, 4, 16, bright, np.random.default_rng(3))
-    factor = 1 + 0.5 * np.random.default_rng(3).uniform(-1, 1, size=6)[5]
-    torch.testing.assert_close(out, (plain * factor).clamp(0, 1))
 
 
 def write_world(root: Path, frame_size: tuple[int, int] = (W, H)) -> Path:
@@ -166,25 +107,3 @@ def test_unreadable_frame_is_skipped_not_fatal(tmp_path, caplog):
     assert batch["crop"].shape == (3, 3, 16, 16) and len(batch["image"]) == 3
     assert batch["gt_box"].shape == (3, 4) and batch["group"].shape == (3,)
     assert collate([None, None]) is None
-
-
-def test_datamodule_needs_the_model_settings(tmp_path):
-    root = write_world(tmp_path)
-    dm = VQ2DDataModule(
-        train=[str(root / "vq2d.json")],
-        val=[str(root / "vq2d.json")],
-        frames_root=str(root / "frames"),
-        batch_size=2,
-        cache="none",
-    )
-    dm.setup("fit")
-    with pytest.raises(InputError, match="attach"):
-        dm.train_dataloader()
-    dm.attach(context=2, size=16)
-    batch = next(iter(dm.train_dataloader()))
-    assert batch["crop"].shape == (2, 3, 16, 16)
-    assert len(dm.val_dataloader()) == 2
-    with pytest.raises(InputError, match="cache"):
-        VQ2DDataModule(cache="gpu")
-    with pytest.raises(InputError, match="cache_dir"):
-        VQ2DDataModule(cache="disk")

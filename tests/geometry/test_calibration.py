@@ -7,8 +7,9 @@ import cv2
 import numpy as np
 import pytest
 
-from egoloc.data.ego4d import load_intrinsics
-from egoloc.data.synthetic.export import WorldSettings, generate_world
+from egoloc.data.ego4d.intrinsics import load_intrinsics
+from egoloc.data.synthetic.export import generate_world
+from egoloc.data.synthetic.settings import WorldSettings
 from egoloc.geometry.calibration import (
     CALIBRATION_JSON,
     calibrate,
@@ -16,7 +17,7 @@ from egoloc.geometry.calibration import (
     select_calibration_frames,
 )
 from egoloc.geometry.clip_poses import pose_clip
-from egoloc.geometry.sfm import SfMConfig, SfMFailure
+from egoloc.geometry.sfm.config import SfMConfig, SfMFailure
 from egoloc.pipeline import clip_frames
 
 

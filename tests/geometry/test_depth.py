@@ -11,14 +11,12 @@ from egoloc.errors import InputError
 from egoloc.geometry.camera import Camera
 from egoloc.geometry.depth import (
     DepthEstimate,
-    NetworkDepth,
     NoisyDepth,
     RandomDepth,
     SfMPointsDepth,
     TrueDepth,
     box_pixel_mask,
     estimate_scale,
-    make_depth_source,
     shrink_box,
     widen_box,
 )
@@ -251,59 +249,6 @@ def test_random_depth_range_and_determinism():
     assert source.object_depth(7, [0, 0, 1, 1]).support == 0
     with pytest.raises(ValueError):
         RandomDepth(low=2.0, high=1.0)
-
-
-class MapModel:
-    """A stand-in network whose prediction is a fixed map."""
-
-    def __init__(self, depth: np.ndarray):
-        self.depth = depth
-        self.calls = []
-
-    def predict(self, image, input_size=None):
-        self.calls.append((image.shape, input_size))
-        return self.depth
-
-
-def test_network_depth_median_of_central_region():
-    depth, _ = synthetic_depth()
-    model = MapModel(depth)
-    image = np.zeros((40, 60, 3), np.uint8)
-    est = NetworkDepth(model, shrink=0.5, input_size=196).object_depth(9, [10, 5, 50, 25], image)
-    assert est.depth == 2.0 and est.source == "network"
-    assert est.support == 20 * 10 - 1  # columns 20..39, rows 10..19, one NaN
-    assert model.calls == [((40, 60, 3), 196)]
-    with pytest.raises(ValueError, match="needs the image"):
-        NetworkDepth(model).object_depth(9, [10, 5, 50, 25])
-
-
-def test_make_depth_source_names():
-    depth, ids = synthetic_depth()
-    clip = clip_with_points(np.array([[0.0, 0.0, 2.0]]), POSE)
-    assert isinstance(make_depth_source("sfm", clip_poses=clip, depth_fn=None), SfMPointsDepth)
-    oracle = make_depth_source("true", depth_fn=lambda f: depth, ids_fn=lambda f: ids, object_id=7)
-    assert oracle.object_depth(0, [10, 5, 50, 25]).depth == 2.0
-    noisy = make_depth_source("noisy:true", depth_fn=lambda f: depth, scale_sigma=0.2, seed=5)
-    assert isinstance(noisy, NoisyDepth) and noisy.name == "noisy:true"
-    assert isinstance(noisy.source, TrueDepth) and noisy.seed == 5
-    rnd = make_depth_source("random", low=1.0, high=2.0)
-    assert 1.0 <= rnd.object_depth(0, [0, 0, 1, 1]).depth < 2.0
-    net = make_depth_source("network", model=MapModel(depth), shrink=0.25)
-    assert isinstance(net, NetworkDepth) and net.shrink == 0.25
-    with pytest.raises(InputError, match="one of network, sfm"):
-        make_depth_source("lidar")
-    with pytest.raises(InputError, match="clip_poses"):
-        make_depth_source("sfm")
-    with pytest.raises(InputError, match="scale_sigma > 0"):
-        make_depth_source("noisy:true", depth_fn=lambda f: depth)
-
-
-def test_make_network_source_without_weights_names_the_missing_file(tmp_path, monkeypatch):
-    monkeypatch.setenv("EGOLOC_CACHE", str(tmp_path))
-    with pytest.raises(InputError) as err:
-        make_depth_source("network")
-    assert "depth_anything_v2_metric_hypersim_vits.pth" in str(err.value)
-    assert str(tmp_path / "depth") in str(err.value)
 
 
 def scale_clip(scale: float, n_frames: int = 4, n_points: int = 30, outliers: float = 0.2):

@@ -6,15 +6,18 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from egoloc.data.ego4d.renderings import load_renderings
 from egoloc.geometry.camera import Camera
-from egoloc.geometry.pose import Sim3, look_at, rotation_about_axis
+from egoloc.geometry.pose import look_at, rotation_about_axis
 from egoloc.geometry.registration import (
     ReferenceRenderings,
     Registration,
     apply_registration,
     estimate_registration,
 )
-from egoloc.geometry.sfm import SfMConfig, _assemble, _Posed
+from egoloc.geometry.sfm.config import SfMConfig
+from egoloc.geometry.sfm.record import PosedFrame, assemble_poses
+from egoloc.geometry.sim3 import Sim3
 
 TRUE = Sim3(2.5, rotation_about_axis([0.2, 0.3, 1.0], 40.0), np.array([1.0, -2.0, 0.5]))
 
@@ -54,12 +57,14 @@ def _two_model_poses():
     T0 = look_at([0.0, 0.0, 0.0], [1.0, 0.0, 0.0])
     T1 = look_at([1.0, 0.0, 0.0], [1.0, 1.0, 0.0])
     posed = {
-        0: _Posed(T0, "mapper", 0, np.array([1]), np.array([[5.0, 6.0]]), np.array([0])),
-        1: _Posed(T1, "localized", 0, np.array([2]), np.array([[7.0, 8.0]]), np.array([1]), 0.4),
-        2: _Posed(T0, "mapper", 1, np.array([3]), np.array([[9.0, 9.0]]), np.array([2])),
+        0: PosedFrame(T0, "mapper", 0, np.array([1]), np.array([[5.0, 6.0]]), np.array([0])),
+        1: PosedFrame(
+            T1, "localized", 0, np.array([2]), np.array([[7.0, 8.0]]), np.array([1]), 0.4
+        ),
+        2: PosedFrame(T0, "mapper", 1, np.array([3]), np.array([[9.0, 9.0]]), np.array([2])),
     }
     points = np.array([[1.0, 0.0, 0.0], [1.0, 1.0, 0.0], [5.0, 5.0, 5.0]])
-    return _assemble(np.array([0, 1, 2, 3]), posed, points, np.array([0, 0, 1]), cam)
+    return assemble_poses(np.array([0, 1, 2, 3]), posed, points, np.array([0, 0, 1]), cam)
 
 
 def test_apply_registration_maps_registered_and_drops_the_other_model() -> None:
@@ -92,9 +97,9 @@ def test_apply_registration_without_any_sim3_changes_nothing() -> None:
     assert out is poses and not out.registered
 
 
-def test_reference_renderings_load(tmp_path) -> None:
+def test_reference_renderings_of_a_list(tmp_path) -> None:
     (tmp_path / "list.txt").write_text("geo_0.jpg 1 2 3\ngeo_1.jpg -1.5 0 2\n")
-    r = ReferenceRenderings.load(tmp_path / "list.txt", tmp_path / "images")
+    r = ReferenceRenderings(tmp_path / "images", tuple(load_renderings(tmp_path / "list.txt")))
     assert [n for n, _ in r.centres] == ["geo_0.jpg", "geo_1.jpg"]
     np.testing.assert_array_equal(r.centres[1][1], [-1.5, 0.0, 2.0])
     assert r.camera is None and r.images_dir == tmp_path / "images"

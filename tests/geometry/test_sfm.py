@@ -11,25 +11,26 @@ import pytest
 
 from egoloc.errors import InputError
 from egoloc.geometry.camera import Camera
-from egoloc.geometry.pose import Sim3, look_at, rotation_angle_deg
-from egoloc.geometry.sfm import (
-    ClipPoses,
-    Reference,
-    SfMConfig,
-    StepLog,
-    _assemble,
-    _Posed,
-    correspondences_2d3d,
+from egoloc.geometry.pose import look_at, rotation_angle_deg
+from egoloc.geometry.sfm.config import SfMConfig
+from egoloc.geometry.sfm.database import (
     database_readable,
-    estimate_pose,
     frame_image_ids,
     frame_items,
-    initial_camera,
     link_images,
     open_database,
+)
+from egoloc.geometry.sfm.features import initial_camera
+from egoloc.geometry.sfm.localization import (
+    Reference,
+    correspondences_2d3d,
+    estimate_pose,
     pair_matches,
     triangulated_correspondences,
 )
+from egoloc.geometry.sfm.record import ClipPoses, PosedFrame, assemble_poses
+from egoloc.geometry.sfm.steps import StepLog
+from egoloc.geometry.sim3 import Sim3
 
 FISHEYE = Camera.radial_fisheye(160.0, 160.0, 120.0, 0.05, -0.01, 320, 240)
 
@@ -39,7 +40,7 @@ def _two_frame_poses() -> ClipPoses:
     T3 = look_at([0.0, 0.0, 1.5], [1.0, 0.0, 1.5])
     T9 = look_at([0.5, 0.2, 1.5], [1.0, 1.0, 1.2])
     posed = {
-        3: _Posed(
+        3: PosedFrame(
             T3,
             "mapper",
             0,
@@ -47,10 +48,12 @@ def _two_frame_poses() -> ClipPoses:
             np.array([[10.5, 20.5], [30.5, 40.5]]),
             np.array([0, 1]),
         ),
-        9: _Posed(T9, "localized", 1, np.array([2]), np.array([[50.0, 60.0]]), np.array([3]), 0.5),
+        9: PosedFrame(
+            T9, "localized", 1, np.array([2]), np.array([[50.0, 60.0]]), np.array([3]), 0.5
+        ),
     }
     points = np.arange(12, dtype=float).reshape(4, 3)
-    return _assemble(np.array([9, 3, 5]), posed, points, np.array([0, 0, 1, 1]), FISHEYE)
+    return assemble_poses(np.array([9, 3, 5]), posed, points, np.array([0, 0, 1, 1]), FISHEYE)
 
 
 def test_clip_poses_accessors() -> None:
@@ -290,3 +293,20 @@ def test_config_validation_and_initial_camera() -> None:
     cam = initial_camera(SfMConfig(initial_focal_factor=0.5), 640, 480)
     assert cam.model == "RADIAL_FISHEYE"
     np.testing.assert_allclose(cam.params, [320.0, 320.0, 240.0, 0.0, 0.0])
+
+
+def test_config_fingerprint_counts_what_each_step_depends_on() -> None:
+    conf = SfMConfig()
+    assert conf.fingerprint() == SfMConfig(num_threads=7).fingerprint()
+    assert conf.fingerprint() != SfMConfig(loc_rounds=3).fingerprint()
+    assert conf.fingerprint("frames") != conf.fingerprint("other frames")
+    features = SfMConfig(peak_threshold=0.01)
+    assert conf.fingerprint(step="features") != features.fingerprint(step="features")
+    assert conf.fingerprint(step="mapping") == features.fingerprint(step="mapping")
+    mapping = SfMConfig(overlap=5)
+    assert conf.fingerprint(step="features") == mapping.fingerprint(step="features")
+    assert conf.fingerprint(step="mapping") != mapping.fingerprint(step="mapping")
+    # localisation is redone on every call: it invalidates no step of the folder
+    localization = SfMConfig(loc_neighbors=3)
+    for step in ("features", "mapping"):
+        assert conf.fingerprint(step=step) == localization.fingerprint(step=step)

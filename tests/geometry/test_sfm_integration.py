@@ -11,13 +11,20 @@ import cv2
 import numpy as np
 import pytest
 
-from egoloc.data.ego4d import load_intrinsics
-from egoloc.data.synthetic.export import WorldSettings, generate_world
+from egoloc.data.ego4d.intrinsics import load_intrinsics
+from egoloc.data.ego4d.renderings import load_renderings
+from egoloc.data.synthetic.export import generate_world
+from egoloc.data.synthetic.settings import WorldSettings
 from egoloc.data.synthetic.truth import load_clip_truth, load_world
 from egoloc.geometry import clip_poses
-from egoloc.geometry.clip_poses import ClipPoses, ReferenceRenderings, SfMConfig, pose_clip
-from egoloc.geometry.pose import Sim3, rotation_angle_deg
-from egoloc.geometry.sfm import database_readable, reconstruct
+from egoloc.geometry.clip_poses import pose_clip
+from egoloc.geometry.pose import rotation_angle_deg
+from egoloc.geometry.registration import ReferenceRenderings
+from egoloc.geometry.sfm.config import SfMConfig
+from egoloc.geometry.sfm.database import database_readable
+from egoloc.geometry.sfm.reconstruction import reconstruct
+from egoloc.geometry.sfm.record import ClipPoses
+from egoloc.geometry.sim3 import Sim3
 from egoloc.pipeline import clip_frames
 
 pytestmark = pytest.mark.slow
@@ -44,7 +51,7 @@ def clip(tmp_path_factory):
     frames = clip_frames(manifest.frames, clip_uid)
     camera = load_intrinsics(manifest.intrinsics)[truth.scan_uid][(320, 240)].camera
     r = manifest.renderings[truth.scan_uid]
-    renderings = ReferenceRenderings.load(r.list_path, r.images_dir, camera)
+    renderings = ReferenceRenderings(r.images_dir, tuple(load_renderings(r.list_path)), camera)
     return frames, renderings, camera, truth
 
 

@@ -11,7 +11,8 @@ import cv2
 import numpy as np
 import pytest
 
-from egoloc.data.ego4d import ClipInfo, FrameBox, QueryKey, VQ2DQuery, write_vq2d
+from egoloc.data.ego4d.records import ClipInfo, FrameBox, QueryKey
+from egoloc.data.ego4d.vq2d import VQ2DQuery, write_vq2d
 from egoloc.data.frames import FrameSource
 from egoloc.data.manifest import Manifest
 from egoloc.models.detector import DetectorConfig

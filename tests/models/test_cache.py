@@ -1,12 +1,13 @@
-"""The feature cache: cached and uncached training give the same loss; disk reuse; fp16 size."""
+"""Filling the feature cache with the detector: cached and uncached training give the same loss;
+disk reuse; fp16 size."""
 
 from __future__ import annotations
 
-import pytest
 import torch
 
-from egoloc.data.vq2d import VQ2DDataModule, collate
-from egoloc.models.cache import CachedSamples, FeatureCache
+from egoloc.data.feature_cache import CachedSamples
+from egoloc.data.vq2d import collate
+from egoloc.models.datamodule import VQ2DDataModule
 from egoloc.models.module import CropConfig, LossConfig, SiameseModule
 
 PICK = [(0, 0), (5, 1), (9, 2), (13, 3)]  # (sample, crop variant): both videos, all queries
@@ -88,8 +89,3 @@ def test_disk_cache_is_reused(tiny_world, tiny_configs, tmp_path, monkeypatch):
     assert {p for p in tmp_path.rglob("*.pt") if not p.parent.name.startswith("crop-")} == {
         p for p in files if not p.parent.name.startswith("crop-")
     }
-
-
-def test_unknown_dtype_is_refused():
-    with pytest.raises(ValueError, match="dtype"):
-        FeatureCache({"frame": "x"}, dtype="int8")

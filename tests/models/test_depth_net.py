@@ -1,4 +1,5 @@
-"""The depth network with random weights: shapes, positivity, checkpoint loading and errors."""
+"""The depth network with random weights: shapes, positivity, checkpoint loading and errors;
+the network as a depth source."""
 
 from __future__ import annotations
 
@@ -9,10 +10,10 @@ import pytest
 import torch
 
 from egoloc.errors import InputError
-from egoloc.geometry.depth import NetworkDepth
 from egoloc.models.depth_net import (
     ARCHS,
     DepthNet,
+    NetworkDepth,
     default_weights_path,
     load_depth_model,
     network_input_size,
@@ -130,3 +131,30 @@ def test_missing_weights_error_names_the_file_and_where_to_put_it(tmp_path, monk
     assert default_weights_path("dpt_base").name == "depth_anything_v2_metric_hypersim_vitb.pth"
     with pytest.raises(InputError, match="dpt_small"):
         load_depth_model(None, arch="dpt_tiny")
+
+
+class MapModel:
+    """A stand-in network whose prediction is a fixed map."""
+
+    def __init__(self, depth: np.ndarray):
+        self.depth = depth
+        self.calls = []
+
+    def predict(self, image, input_size=None):
+        self.calls.append((image.shape, input_size))
+        return self.depth
+
+
+def test_network_depth_median_of_central_region():
+    # background at 5 m, an object at 2 m in rows 10..19, columns 20..39, one NaN
+    depth = np.full((40, 60), 5.0, np.float32)
+    depth[10:20, 20:40] = 2.0
+    depth[15, 30] = np.nan
+    model = MapModel(depth)
+    image = np.zeros((40, 60, 3), np.uint8)
+    est = NetworkDepth(model, shrink=0.5, input_size=196).object_depth(9, [10, 5, 50, 25], image)
+    assert est.depth == 2.0 and est.source == "network"
+    assert est.support == 20 * 10 - 1  # columns 20..39, rows 10..19, one NaN
+    assert model.calls == [((40, 60, 3), 196)]
+    with pytest.raises(ValueError, match="needs the image"):
+        NetworkDepth(model).object_depth(9, [10, 5, 50, 25])

@@ -83,7 +83,8 @@ def test_config_from_yaml(tmp_path):
 
 @pytest.mark.slow
 def test_load_frames_of_a_synthetic_world(tmp_path):
-    from egoloc.data.synthetic.export import WorldSettings, generate_world
+    from egoloc.data.synthetic.export import generate_world
+    from egoloc.data.synthetic.settings import WorldSettings
     from egoloc.data.synthetic.truth import load_clip_truth
 
     settings = WorldSettings(

@@ -234,7 +234,7 @@ def test_validation_reports_metrics_per_object_size(tiny_world, tiny_configs):
     so its figures are the overall ones, and the empty groups are not reported."""
     from lightning import Trainer
 
-    from egoloc.data.vq2d import VQ2DDataModule
+    from egoloc.models.datamodule import VQ2DDataModule
 
     torch.manual_seed(0)
     module = SiameseModule(*tiny_configs)
@@ -254,7 +254,7 @@ def test_validation_reports_metrics_per_object_size(tiny_world, tiny_configs):
 def test_each_evaluated_frame_is_counted_in_its_own_size_group(tiny_world, tiny_configs):
     """Three frames whose boxes fall in three groups: each frame's hit, recall and group are
     recorded side by side (what the per-size figures are computed from)."""
-    from egoloc.data.vq2d import VQ2DDataModule
+    from egoloc.models.datamodule import VQ2DDataModule
     from egoloc.models.labels import SIZE_GROUPS, retrieval_hits
 
     torch.manual_seed(0)

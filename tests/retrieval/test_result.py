@@ -1,7 +1,9 @@
-"""The VQ2D result: selection in frame numbers, JSON round trip, bad files."""
+"""The VQ2D result: selection in frame numbers, the selection stage, JSON round trip, bad
+files."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -10,7 +12,7 @@ import pytest
 
 from egoloc.errors import InputError
 from egoloc.retrieval.peaks import PeakConfig
-from egoloc.retrieval.result import QueryResponse, SelectedFrame, VQ2DResult
+from egoloc.retrieval.result import QueryResponse, SelectedFrame, VQ2DResult, select_responses
 
 
 def test_select_reports_clip_frames_boxes_and_scores(two_sightings: QueryResponse) -> None:
@@ -56,6 +58,25 @@ def test_gt_track_boxes_selects_the_true_boxes(two_sightings: QueryResponse) -> 
         r.select(strategy="gt_track_boxes", true_frames=frames, true_boxes=true[:2])
     with pytest.raises(InputError, match="true_boxes"):
         r.select(strategy="gt_track_boxes", true_frames=frames)
+
+
+def test_select_responses_gives_each_query_its_true_track(two_sightings: QueryResponse) -> None:
+    from egoloc.data.ego4d.records import FrameBox, QueryKey
+    from egoloc.data.ego4d.vq2d import VQ2DQuery
+
+    track = tuple(FrameBox(f, f, f, f + 10, f + 10, 320, 240) for f in (60, 61, 125))
+    crop = FrameBox(129, 0, 0, 10, 10, 320, 240)
+    query = VQ2DQuery(QueryKey("clip-a", 2, "3"), "video-a", 130, crop, track)
+    (oracle,) = select_responses([two_sightings], [query], PeakConfig(strategy="gt_track_boxes"))
+    assert [s.frame for s in oracle.selected] == [60, 61, 125]
+    assert oracle.selected[0].box == (60.0, 60.0, 70.0, 70.0)
+    untracked = dataclasses.replace(query, response_track=())
+    (last,) = select_responses([two_sightings], [untracked], PeakConfig(strategy="last_peak"))
+    assert [s.frame for s in last.selected] == [105]
+    with pytest.raises(InputError, match="response track"):  # an oracle needs the track
+        select_responses([two_sightings], [untracked], PeakConfig(strategy="gt_track_boxes"))
+    with pytest.raises(ValueError):  # one signal per query
+        select_responses([two_sightings], [query, query], PeakConfig())
 
 
 def test_frames_without_proposals_are_never_selected(two_sightings: QueryResponse) -> None:

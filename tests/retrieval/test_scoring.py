@@ -20,7 +20,8 @@ import torch
 from torch import nn
 
 from egoloc.cli import main as cli_main
-from egoloc.data.ego4d import ClipInfo, FrameBox, QueryKey, VQ2DQuery, write_vq2d
+from egoloc.data.ego4d.records import ClipInfo, FrameBox, QueryKey
+from egoloc.data.ego4d.vq2d import VQ2DQuery, write_vq2d
 from egoloc.data.frames import FrameSource
 from egoloc.data.manifest import Manifest
 from egoloc.errors import InputError

@@ -4,24 +4,21 @@ It holds the metric table (when the answered file has ground truth), one row per
 coverage, registration residual, time per stage, failure), one row per query (selected
 frames, whether it has a world point, its L2 error when known, why not), and for the first
 queries of the run their score signal (:mod:`egoloc.retrieval.plot`) and a top-down map
-(:func:`egoloc.report.topdown_figure`) under ``report/``.
+(:func:`egoloc.report.figures.topdown_figure`) under ``report/``.
 """
 
 from __future__ import annotations
 
-import logging
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
 from egoloc.pipeline import ClipResult, Dataset, PipelineConfig
-from egoloc.report import save_figure, topdown_figure
+from egoloc.report.figures import save_figure, topdown_figure
 from egoloc.retrieval.plot import score_figure
 from egoloc.retrieval.result import true_track
 from egoloc.utils.io import atomic_write
-
-log = logging.getLogger("egoloc.report")
 
 MAX_PLOTS = 6
 

@@ -1,0 +1,164 @@
+"""The feature cache: the detector is frozen, so what it makes of a training frame never
+changes; compute it once and train the head from the cache, never re-running the backbone.
+This module is the store, its fingerprints and the Dataset read from it;
+:func:`egoloc.models.cache.fill_cache` fills it with the detector.
+
+What is cached, per training set (all tensors of one entry in one dict):
+
+- ``frame/<frame>``: ``boxes (P, 4)`` float32 and ``feats (P, C, S, S)``: the frame's top-P
+  proposals by objectness (P = the head's ``proposals_per_sample``) and their p3 features;
+- ``gt/<sample>``: ``feat (C, S, S)``: the feature of the sample's ground-truth box;
+- ``crop/<query>_<variant>``: ``feat (C, S, S)``: each fixed crop variant of each query.
+
+Features are stored in ``dtype`` (float16 halves the size) and come back as float32. The cache
+lives in memory, or on disk as one ``torch.save`` file per entry under
+``directory/<kind>-<fingerprint>/``, where the fingerprint hashes what that kind depends on (the
+detector's config and weights, P and the samples for frames; the detector and the crop settings
+for crops): a cache made with other settings is never read.
+Size: ``frames x P x C x S x S x bytes`` (+ one ``C x S x S`` per sample and crop variant);
+:meth:`FeatureCache.nbytes` reports it.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any, Protocol
+
+import torch
+from torch import Tensor
+from torch.utils.data import Dataset
+
+from egoloc.data.vq2d import VQ2DSamples
+from egoloc.utils.io import atomic_path, settings_hash
+
+DTYPES = {"float16": torch.float16, "float32": torch.float32}
+
+
+class FeatureCache:
+    """A store of named tensor dicts, in memory or on disk.
+
+    Args:
+        fingerprints: per kind of entry (the part of a name before ``/``), the identity of the
+            settings its entries were made with.
+        directory: ``None`` for memory, else the folder holding ``<kind>-<fingerprint>/``.
+        dtype: ``"float16"`` or ``"float32"``, the storage type of features.
+    """
+
+    def __init__(
+        self,
+        fingerprints: dict[str, str],
+        directory: str | os.PathLike[str] | None = None,
+        dtype: str = "float16",
+    ) -> None:
+        if dtype not in DTYPES:
+            raise ValueError(f"cache dtype must be one of {sorted(DTYPES)}, got {dtype!r}")
+        self.fingerprints = fingerprints
+        self.dtype = DTYPES[dtype]
+        self.directory = None if directory is None else Path(directory)
+        self._memory: dict[str, dict[str, Tensor]] = {}
+
+    def _file(self, name: str) -> Path:
+        assert self.directory is not None
+        kind, _, rest = name.partition("/")
+        folder = f"{kind}-{self.fingerprints[kind]}"
+        return self.directory / folder / (rest.replace("/", "__") + ".pt")
+
+    def __contains__(self, name: str) -> bool:
+        return name in self._memory if self.directory is None else self._file(name).is_file()
+
+    def put(self, name: str, tensors: dict[str, Tensor]) -> None:
+        """Store an entry; floating tensors named ``feat*`` are stored in the cache's dtype."""
+        entry = {
+            k: (v.to(self.dtype) if k.startswith("feat") else v).detach().cpu().contiguous().clone()
+            for k, v in tensors.items()
+        }
+        if self.directory is None:
+            self._memory[name] = entry
+            return
+        with atomic_path(self._file(name)) as tmp:
+            torch.save(entry, tmp)
+
+    def get(self, name: str) -> dict[str, Tensor]:
+        """An entry, floating tensors as float32."""
+        if self.directory is None:
+            entry = self._memory[name]
+        else:
+            entry = torch.load(self._file(name), map_location="cpu", weights_only=True)
+        return {k: v.float() if v.is_floating_point() else v for k, v in entry.items()}
+
+    def nbytes(self) -> int:
+        """Bytes held (memory) or on disk."""
+        if self.directory is None:
+            return sum(
+                v.numel() * v.element_size() for e in self._memory.values() for v in e.values()
+            )
+        folders = {f"{k}-{v}" for k, v in self.fingerprints.items()}
+        return sum(f.stat().st_size for d in folders for f in (self.directory / d).glob("*.pt"))
+
+
+class DetectorIdentity(Protocol):
+    """What the fingerprints take of a detector (:class:`egoloc.models.detector.FrozenDetector`
+    has both): its settings and a fingerprint of its weights."""
+
+    config: Any
+    fingerprint: str
+
+
+def cache_fingerprints(
+    dataset: VQ2DSamples, detector: DetectorIdentity, proposals_per_sample: int
+) -> dict[str, str]:
+    """Per kind of entry, a hash of everything its entries depend on: frame and ground-truth
+    entries on the detector, P and the samples; crop entries on the detector, the crop
+    settings and the queries (so changing the crop settings keeps the frames)."""
+    detector_id = (detector.config, detector.fingerprint)
+    samples = [(s.query, s.box.frame_number, s.box.xyxy.tolist()) for s in dataset.samples]
+    queries = [(str(q.key), q.crop.frame_number, q.crop.xyxy.tolist()) for q in dataset.queries]
+    frames = settings_hash(*detector_id, proposals_per_sample, queries, samples)
+    crops = settings_hash(
+        *detector_id,
+        dataset.context,
+        dataset.size,
+        dataset.augment,
+        dataset.crop_variants,
+        dataset.seed,
+        queries,
+    )
+    return {"frame": frames, "gt": frames, "crop": crops}
+
+
+class CachedSamples(Dataset):
+    """The items of a :class:`VQ2DSamples` taken from a filled :class:`FeatureCache`.
+
+    An item: ``prop_boxes (P, 4)``, ``prop_feats (P, C, S, S)``, ``gt_feat (C, S, S)``,
+    ``crop_feat (C, S, S)``, ``gt_box (4,)``, ``group``, ``query``. The crop variant is drawn as
+    :class:`VQ2DSamples` draws it.
+    """
+
+    def __init__(self, dataset: VQ2DSamples, cache: FeatureCache, usable: list[int]) -> None:
+        self.dataset = dataset
+        self.cache = cache
+        self.usable = usable
+
+    def __len__(self) -> int:
+        return len(self.usable)
+
+    def get(self, index: int, variant: int) -> dict[str, Tensor]:
+        """Item ``index`` (of the usable samples) with crop ``variant``."""
+        i = self.usable[index]
+        s = self.dataset.samples[i]
+        q = self.dataset.queries[s.query]
+        frame = self.cache.get(f"frame/{self.dataset.frame_key(i)}")
+        gt = self.cache.get(f"gt/{i}")
+        return {
+            "prop_boxes": frame["boxes"],
+            "prop_feats": frame["feats"],
+            "gt_feat": gt["feat"],
+            "crop_feat": self.cache.get(f"crop/{s.query}_{variant}")["feat"],
+            "gt_box": gt["box"],
+            "group": torch.tensor(q.group),
+            "query": torch.tensor(s.query),
+        }
+
+    def __getitem__(self, index: int) -> dict[str, Tensor]:
+        return self.get(index, self.dataset.draw_variant())

@@ -1,0 +1,151 @@
+"""The settings of the pose stage, :class:`SfMConfig`, and the failure of a clip that cannot be
+posed, :class:`SfMFailure`.
+
+Cached results carry :meth:`SfMConfig.fingerprint`: the hash of the settings they depend on
+and of their inputs. ``num_threads`` changes how fast a result is made, not what it is, and
+never counts.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+from egoloc.errors import EgolocError, InputError
+from egoloc.geometry.camera import MODELS
+from egoloc.utils.io import settings_hash
+
+_STEP_SETTINGS: dict[str, tuple[str, ...]] = {
+    # the camera and the features in the database
+    "features": (
+        "camera_model",
+        "initial_focal_factor",
+        "max_image_size",
+        "max_num_features",
+        "peak_threshold",
+    ),
+    # the matches and the mapper's models
+    "mapping": (
+        "overlap",
+        "quadratic_overlap",
+        "vocab_tree_path",
+        "loop_detection_period",
+        "two_view_min_inliers",
+        "guided_matching",
+        "mapper",
+        "abs_pose_min_num_inliers",
+        "init_min_tri_angle",
+        "abs_pose_min_inlier_ratio",
+        "ba_global_max_num_iterations",
+        "min_model_size",
+        "map_every",
+        "seed",
+    ),
+}
+_SPEED_ONLY = ("num_threads",)
+
+
+class SfMFailure(EgolocError):
+    """A clip that cannot be posed (the message says why, in words)."""
+
+
+@dataclass(frozen=True)
+class SfMConfig:
+    """Settings of the pose stage (calibration, reconstruction, localisation, registration).
+
+    The mapping defaults are the paper's (``abs_pose_min_num_inliers`` 15,
+    ``init_min_tri_angle`` 12, ``abs_pose_min_inlier_ratio`` 0.2,
+    ``ba_global_max_num_iterations`` 30).
+    """
+
+    # camera
+    camera_model: str = "RADIAL_FISHEYE"
+    initial_focal_factor: float = 0.55  # unknown intrinsics: f = factor * max(width, height)
+    # features
+    max_image_size: int = -1  # longest side SIFT sees (-1: full resolution)
+    max_num_features: int = 8192
+    peak_threshold: float = 0.003  # SIFT contrast threshold (COLMAP: 0.0067); more in blur
+    # matching
+    overlap: int = 10
+    quadratic_overlap: bool = True
+    vocab_tree_path: str | None = None  # enables loop detection
+    loop_detection_period: int = 10
+    two_view_min_inliers: int = 15
+    # guided matching finds more matches along each verified two-view geometry; it helped on
+    # fast turns but can corrupt the map where a pair is fitted by a homography (rotation)
+    guided_matching: bool = False
+    # mapping
+    mapper: str = "incremental"  # or "global"
+    abs_pose_min_num_inliers: int = 15
+    init_min_tri_angle: float = 12.0
+    abs_pose_min_inlier_ratio: float = 0.2
+    ba_global_max_num_iterations: int = 30
+    min_model_size: int = 10
+    map_every: int = 1  # the mapper sees every k-th frame; the others are localised
+    # localisation of unregistered frames
+    localize: bool = True
+    loc_neighbors: int = 10  # nearest posed frames each unposed frame is matched against
+    loc_guided_matching: bool = False  # match those pairs again, with guided matching
+    loc_keyframes: bool = True  # also match unposed frames to keyframes of the whole clip
+    keyframes: int = 30  # posed frames an image of unknown place is first matched against
+    keyframe_refs: int = 3  # best of those whose neighbourhoods are matched next
+    loc_rounds: int = 2  # localised frames serve as references in the next round
+    loc_min_inliers: int = 15
+    loc_min_inlier_ratio: float = 0.1
+    loc_max_error: float = 8.0  # pixels
+    loc_min_tri_angle: float = 2.0  # degrees: parallax of points triangulated for localisation
+    loc_tri_max_error: float = 4.0  # pixels: their reprojection error in every reference
+    # self-calibration (egoloc.geometry.calibration)
+    calib_num_frames: int = 100
+    calib_min_sharpness: float = 100.0  # variance of the Laplacian
+    calib_min_frames: int = 30
+    calib_min_registered: float = 0.5  # fraction of the chosen frames the model must pose
+    # registration to the scan frame (egoloc.geometry.registration)
+    reg_min_renderings: int = 3
+    reg_max_error: float = 0.3  # metres: Sim3 inlier distance of a rendering's centre
+    # run
+    num_threads: int = 2
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.camera_model not in MODELS:
+            raise InputError(
+                "SfMConfig", "camera_model", f"one of {', '.join(MODELS)}", self.camera_model
+            )
+        if self.mapper not in ("incremental", "global"):
+            raise InputError("SfMConfig", "mapper", '"incremental" or "global"', self.mapper)
+        if self.map_every < 1:
+            raise InputError("SfMConfig", "map_every", "a positive integer", self.map_every)
+        if self.reg_min_renderings < 3:
+            raise InputError(
+                "SfMConfig",
+                "reg_min_renderings",
+                "at least 3 (a Sim3 needs three)",
+                self.reg_min_renderings,
+            )
+
+    @property
+    def threads(self) -> int:
+        """The threads pycolmap is given: ``num_threads``, at least one."""
+        return max(1, int(self.num_threads))
+
+    def fingerprint(self, *inputs: Any, step: str | None = None) -> str:
+        """The settings hash a cached result made with these settings carries.
+
+        Args:
+            *inputs: what else the result depends on (frames, intrinsics, renderings), in a
+                form :func:`egoloc.utils.io.settings_hash` takes.
+            step: ``"features"`` or ``"mapping"``: only the settings that step of
+                :func:`egoloc.geometry.sfm.reconstruction.reconstruct` depends on; ``None``:
+                every setting.
+
+        Returns:
+            A short hex string.
+        """
+        settings = dataclasses.asdict(self)
+        if step is None:
+            names = tuple(name for name in settings if name not in _SPEED_ONLY)
+        else:
+            names = _STEP_SETTINGS[step]
+        return settings_hash({name: settings[name] for name in names}, *inputs)

@@ -1,0 +1,199 @@
+"""Mapping of a clip's matched images with COLMAP's incremental (the paper's settings) or
+global mapper, every model kept (:func:`run_mapping`), and their merge into one result: models
+that share registered frames are aligned into the largest one, the others stay separate, told
+apart by ``model_id`` (:func:`merge_models`).
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any, TypeVar
+
+import numpy as np
+import pycolmap
+
+from egoloc.geometry.camera import Camera
+from egoloc.geometry.pose import pose_from_colmap
+from egoloc.geometry.sfm.config import SfMConfig
+from egoloc.geometry.sfm.database import colmap_quiet
+from egoloc.geometry.sfm.record import ClipPoses, PosedFrame, assemble_poses
+from egoloc.geometry.sim3 import Sim3
+
+_Options = TypeVar("_Options", pycolmap.IncrementalPipelineOptions, pycolmap.GlobalPipelineOptions)
+
+
+def _pipeline_options(
+    opts: _Options, conf: SfMConfig, names: Sequence[str], min_model_size: int
+) -> _Options:
+    """``opts`` with the settings both mappers share: threads, seed, the images to map and the
+    smallest model kept."""
+    opts.num_threads = conf.threads
+    opts.random_seed = conf.seed
+    opts.image_names = list(names)
+    opts.min_model_size = min_model_size
+    opts.mapper.num_threads = conf.threads
+    opts.mapper.random_seed = conf.seed
+    return opts
+
+
+def _mapping_options_incremental(
+    conf: SfMConfig, names: Sequence[str], refine_intrinsics: bool
+) -> pycolmap.IncrementalPipelineOptions:
+    opts = _pipeline_options(
+        pycolmap.IncrementalPipelineOptions(), conf, names, conf.min_model_size
+    )
+    opts.multiple_models = True
+    opts.extract_colors = False
+    opts.ba_global_max_num_iterations = conf.ba_global_max_num_iterations
+    opts.ba_refine_focal_length = refine_intrinsics
+    opts.ba_refine_extra_params = refine_intrinsics
+    opts.ba_refine_principal_point = False
+    mapper = opts.mapper
+    mapper.abs_pose_min_num_inliers = conf.abs_pose_min_num_inliers
+    mapper.init_min_tri_angle = conf.init_min_tri_angle
+    mapper.abs_pose_min_inlier_ratio = conf.abs_pose_min_inlier_ratio
+    mapper.abs_pose_refine_focal_length = refine_intrinsics
+    mapper.abs_pose_refine_extra_params = refine_intrinsics
+    return opts
+
+
+def _mapping_options_global(
+    conf: SfMConfig, names: Sequence[str], refine_intrinsics: bool
+) -> pycolmap.GlobalPipelineOptions:
+    opts = _pipeline_options(
+        pycolmap.GlobalPipelineOptions(), conf, names, min(conf.min_model_size, 3)
+    )
+    mapper = opts.mapper
+    mapper.bundle_adjustment.refine_focal_length = refine_intrinsics
+    mapper.bundle_adjustment.refine_extra_params = refine_intrinsics
+    mapper.bundle_adjustment.refine_principal_point = False
+    mapper.global_positioning.use_gpu = False
+    mapper.bundle_adjustment.ceres.use_gpu = False
+    return opts
+
+
+def run_mapping(
+    db_path: Path,
+    image_dir: Path,
+    names: Sequence[str],
+    out_dir: Path,
+    conf: SfMConfig,
+    refine_intrinsics: bool,
+) -> list[pycolmap.Reconstruction]:
+    """Map the images ``names`` with ``conf.mapper``; every model is written atomically to
+    ``out_dir/<k>`` (largest first) and returned in that order.
+
+    Args:
+        refine_intrinsics: refine focal length and distortion (unknown intrinsics); known
+            intrinsics are held fixed.
+    """
+    tmp = out_dir.with_name(out_dir.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    pycolmap.set_random_seed(conf.seed)
+    with colmap_quiet():
+        if conf.mapper == "incremental":
+            incremental = _mapping_options_incremental(conf, names, refine_intrinsics)
+            models = pycolmap.incremental_mapping(db_path, image_dir, tmp / "raw", incremental)
+        else:
+            global_ = _mapping_options_global(conf, names, refine_intrinsics)
+            models = pycolmap.global_mapping(db_path, image_dir, tmp / "raw", global_)
+    ordered = sorted(models.values(), key=lambda r: -r.num_reg_images())
+    shutil.rmtree(tmp / "raw", ignore_errors=True)
+    for k, rec in enumerate(ordered):
+        (tmp / str(k)).mkdir()
+        rec.write(tmp / str(k))
+    shutil.rmtree(out_dir, ignore_errors=True)
+    os.replace(tmp, out_dir)
+    return ordered
+
+
+def load_models(out_dir: Path) -> list[pycolmap.Reconstruction]:
+    """The models :func:`run_mapping` wrote, largest first."""
+    if not out_dir.is_dir():
+        return []
+    ks = sorted(int(p.name) for p in out_dir.iterdir() if p.name.isdigit())
+    return [pycolmap.Reconstruction(out_dir / str(k)) for k in ks]
+
+
+def merge_models(
+    models: Sequence[pycolmap.Reconstruction],
+    frame_ids: dict[int, int],
+    camera: Camera | None,
+) -> tuple[ClipPoses, list[dict[str, Any]]]:
+    """Frames and points of every model, those aligned to a larger model expressed in its
+    frame.
+
+    Each model is aligned (a Sim3 through the reprojections of their common registered
+    frames) to the first earlier group it shares frames with; models that align to none start
+    a group of their own. A frame registered in several models keeps the pose of the first
+    (largest). Group ids are the result's ``model_id``.
+
+    Args:
+        models: reconstructions, largest first.
+        frame_ids: database image id of every clip frame.
+        camera: the clip's intrinsics (``None``: taken from the largest model, refined).
+
+    Returns:
+        ``(poses, report)``: the mapper's poses (sources ``"mapper"`` or ``"none"``) and one
+        JSON-friendly entry per model.
+    """
+    id_to_frame = {v: k for k, v in frame_ids.items()}
+    if camera is None and models:
+        cam_id = next(iter(models[0].images.values())).camera_id
+        camera = Camera.from_colmap(models[0].cameras[cam_id])
+    groups: list[int] = []  # index of the base model of each group
+    posed: dict[int, PosedFrame] = {}
+    points: list[np.ndarray] = []
+    point_model: list[np.ndarray] = []
+    n_points = 0
+    report = []
+    for k, rec in enumerate(models):
+        group, to_group = len(groups), Sim3.identity()
+        for g, base in enumerate(groups):
+            if not set(rec.reg_image_ids()) & set(models[base].reg_image_ids()):
+                continue
+            s = pycolmap.align_reconstructions_via_reprojections(rec, models[base])
+            if s is not None:
+                group, to_group = g, Sim3.from_colmap(s)
+                break
+        if group == len(groups):
+            groups.append(k)
+        ids = np.array(sorted(rec.point3D_ids()), dtype=np.int64)
+        index = dict(zip(ids.tolist(), range(n_points, n_points + len(ids)), strict=True))
+        xyz = np.array([rec.points3D[int(pid)].xyz for pid in ids]).reshape(-1, 3)
+        points.append(to_group.apply(xyz))
+        point_model.append(np.full(len(ids), group, dtype=np.int64))
+        n_points += len(ids)
+        added = 0
+        for image_id in rec.reg_image_ids():
+            fn = id_to_frame.get(int(image_id))
+            if fn is None or fn in posed:
+                continue
+            image = rec.images[image_id]
+            observed = image.get_observation_points2D()
+            posed[fn] = PosedFrame(
+                to_group.apply_pose(pose_from_colmap(image)),
+                "mapper",
+                group,
+                np.array(image.get_observation_point2D_idxs(), dtype=np.int64),
+                np.array([p.xy for p in observed], dtype=np.float64).reshape(-1, 2),
+                np.array([index[int(p.point3D_id)] for p in observed], dtype=np.int64),
+            )
+            added += 1
+        report.append(
+            {
+                "model": k,
+                "model_id": group,
+                "aligned_to": None if groups[group] == k else groups[group],
+                "registered": int(rec.num_reg_images()),
+                "new_frames": added,
+                "points": int(len(ids)),
+            }
+        )
+    pts = np.concatenate(points) if points else np.zeros((0, 3))
+    pm = np.concatenate(point_model) if point_model else np.zeros(0, dtype=np.int64)
+    return assemble_poses(np.array(sorted(frame_ids)), posed, pts, pm, camera), report

@@ -1,0 +1,136 @@
+"""Matching and two-view verification of a clip's images in its COLMAP database: each frame
+against its successors (:func:`match_sequential`), given pairs (:func:`match_pairs`), and
+images of unknown place against the posed frames of the whole clip
+(:func:`match_to_keyframes`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+
+from egoloc.errors import InputError
+from egoloc.geometry.sfm.config import SfMConfig
+from egoloc.geometry.sfm.database import (
+    colmap_quiet,
+    frame_images,
+    image_ids_by_name,
+    open_database,
+)
+from egoloc.geometry.sfm.record import ClipPoses
+from egoloc.utils.io import atomic_path
+
+
+def _match(
+    matcher: Callable[..., None],
+    db_path: Path,
+    pairing: pycolmap.SequentialPairingOptions | pycolmap.ImportedPairingOptions,
+    conf: SfMConfig,
+    guided: bool,
+) -> None:
+    """Run a pycolmap matcher (``match_sequential``, ``match_image_pairs``) on the CPU with
+    its ``pairing`` options and the matching and verification options of ``conf``."""
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.num_threads = conf.threads
+    matching.guided_matching = guided
+    verification = pycolmap.TwoViewGeometryOptions()
+    verification.min_num_inliers = conf.two_view_min_inliers
+    verification.ransac.random_seed = conf.seed
+    with colmap_quiet():
+        matcher(
+            db_path,
+            matching_options=matching,
+            pairing_options=pairing,
+            verification_options=verification,
+            device=pycolmap.Device.cpu,
+        )
+
+
+def match_sequential(db_path: Path, conf: SfMConfig) -> None:
+    """Match each image to its ``conf.overlap`` successors in name order (plus quadratic
+    steps); loop detection with ``conf.vocab_tree_path`` when given."""
+    pairing = pycolmap.SequentialPairingOptions()
+    pairing.overlap = conf.overlap
+    pairing.quadratic_overlap = conf.quadratic_overlap
+    pairing.num_threads = conf.threads
+    if conf.vocab_tree_path:
+        if not Path(conf.vocab_tree_path).is_file():
+            raise InputError(
+                conf.vocab_tree_path, None, "a COLMAP vocabulary tree file (vocab_tree_path)"
+            )
+        pairing.loop_detection = True
+        pairing.loop_detection_period = conf.loop_detection_period
+        pairing.vocab_tree_path = str(conf.vocab_tree_path)
+    _match(pycolmap.match_sequential, db_path, pairing, conf, conf.guided_matching)
+
+
+def match_pairs(
+    db_path: Path, pairs: Sequence[tuple[str, str]], conf: SfMConfig, guided: bool = False
+) -> None:
+    """Match and verify given image pairs (by name).
+
+    Args:
+        guided: match again with guided matching (more matches along the epipolar geometry
+            of the verified ones), replacing earlier matches of these pairs; otherwise pairs
+            already matched are skipped.
+    """
+    if not pairs:
+        return
+    if guided:
+        ids = image_ids_by_name(db_path)
+        with open_database(db_path) as db:
+            for a, b in pairs:
+                if db.exists_matches(ids[a], ids[b]):
+                    db.delete_matches(ids[a], ids[b])
+                if db.exists_two_view_geometry(ids[a], ids[b]):
+                    db.delete_two_view_geometry(ids[a], ids[b])
+    pairing = pycolmap.ImportedPairingOptions()
+    with atomic_path(db_path.parent / "pairs.txt") as tmp:
+        tmp.write_text("".join(f"{a} {b}\n" for a, b in pairs))
+        pairing.match_list_path = str(tmp)
+        _match(pycolmap.match_image_pairs, db_path, pairing, conf, guided)
+
+
+def _keyframes(poses: ClipPoses, count: int) -> list[int]:
+    """Up to ``count`` posed frames spread evenly over the clip, per model."""
+    chosen: list[int] = []
+    for model in np.unique(poses.model_id[poses.model_id >= 0]):
+        fns = poses.frame_numbers[poses.model_id == model]
+        take = np.unique(np.linspace(0, len(fns) - 1, min(count, len(fns))).round().astype(int))
+        chosen.extend(int(f) for f in fns[take])
+    return chosen
+
+
+def match_to_keyframes(
+    db_path: Path, names: Sequence[str], poses: ClipPoses, conf: SfMConfig
+) -> None:
+    """Match images (by name) to the clip's posed frames without knowing where they are:
+    first to ``conf.keyframes`` posed frames spread evenly over each model, then to the posed
+    frames around the ``conf.keyframe_refs`` keyframes each image matched best."""
+    frames = frame_images(db_path)
+    keyframes = [fn for fn in _keyframes(poses, conf.keyframes) if fn in frames]
+    match_pairs(db_path, [(r, frames[k][1]) for r in names for k in keyframes], conf)
+    posed = np.array([int(f) for f in poses.frame_numbers[poses.posed] if int(f) in frames])
+    if len(keyframes) < 2 or not len(posed):
+        return
+    radius = max(1, int(np.ceil(np.median(np.diff(sorted(keyframes))))))
+    ids = image_ids_by_name(db_path)
+    with open_database(db_path) as db:
+        pair_ids, counts = db.read_two_view_geometry_num_inliers()
+    inliers = dict(zip(pair_ids, counts, strict=True))
+    pairs: list[tuple[str, str]] = []
+    for r in names:
+        scores = np.array(
+            [
+                inliers.get(pycolmap.image_pair_to_pair_id(ids[r], frames[k][0]), 0)
+                for k in keyframes
+            ]
+        )
+        for j in np.argsort(-scores, kind="stable")[: conf.keyframe_refs]:
+            if scores[j] > 0:
+                near = posed[np.abs(posed - keyframes[j]) <= radius]
+                pairs.extend((r, frames[int(f)][1]) for f in near)
+    match_pairs(db_path, sorted(set(pairs)), conf)

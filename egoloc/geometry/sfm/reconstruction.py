@@ -1,0 +1,194 @@
+"""Camera poses of one clip by structure from motion with pycolmap, every frame posed or
+explicitly marked unposed: :func:`reconstruct`.
+
+It chains small steps, each a helper of its own:
+
+1. :func:`~egoloc.geometry.sfm.database.link_images`: the clip's frames appear in
+   ``work_dir/images/frames/`` under names that carry their frame numbers (``000123.jpg``),
+   symbolic links where possible;
+2. :func:`~egoloc.geometry.sfm.features.extract_features`: SIFT into ``work_dir/database.db``,
+   one camera for every frame (known intrinsics, held fixed later, or an initial guess that
+   the mapper refines);
+3. :func:`~egoloc.geometry.sfm.matching.match_sequential`: each frame against its
+   ``overlap`` successors (plus quadratic steps), with loop detection when a vocabulary tree
+   is given;
+4. :func:`~egoloc.geometry.sfm.mapping.run_mapping`: COLMAP's incremental mapper (the
+   paper's settings) or the global mapper, every model kept, on every frame (or every
+   ``map_every``-th: a faster map, the others localised);
+5. :func:`~egoloc.geometry.sfm.mapping.merge_models`: models that share registered frames
+   are aligned into the largest one; the others stay separate, told apart by ``model_id``;
+6. :func:`~egoloc.geometry.sfm.localization.localize_unregistered`: frames the mapper left
+   out are matched to their nearest posed frames and, wherever they may be looking, to
+   keyframes of the whole clip (:func:`~egoloc.geometry.sfm.matching.match_to_keyframes`),
+   then posed against the map.
+
+Resuming: ``work_dir/state.json`` (:class:`~egoloc.geometry.sfm.steps.StepLog`) records each
+step done with the hash of the settings it used. Other frames, intrinsics or feature settings
+rebuild the folder; other matching or mapping settings redo matching and mapping; a step not
+recorded (an interrupted run) is redone from its start, and a database that SQLite cannot read
+is rebuilt. Localisation is recomputed on every call (it takes seconds).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import os
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from egoloc.errors import InputError
+from egoloc.geometry.camera import Camera
+from egoloc.geometry.sfm.config import SfMConfig, SfMFailure
+from egoloc.geometry.sfm.database import (
+    database_readable,
+    frame_image_ids,
+    frame_items,
+    image_size,
+    link_images,
+    open_database,
+)
+from egoloc.geometry.sfm.features import extract_features, initial_camera
+from egoloc.geometry.sfm.localization import localize_unregistered
+from egoloc.geometry.sfm.mapping import load_models, merge_models, run_mapping
+from egoloc.geometry.sfm.matching import match_sequential
+from egoloc.geometry.sfm.record import ClipPoses, assemble_poses, posed_frames
+from egoloc.geometry.sfm.steps import StepLog
+from egoloc.utils.io import settings_hash
+
+log = logging.getLogger("egoloc.sfm")
+
+
+def _prepare_database(steps: StepLog, db_path: Path, mapping_key: str) -> None:
+    """Drop what an interrupted or corrupted run left: the database when its features are
+    not complete or SQLite cannot read it, its matches when matching was not completed with
+    the current settings (matching and mapping are redone together, so a model never depends
+    on the pairs that localisation or registration matched later)."""
+    if db_path.exists() and (not steps.done("features") or not database_readable(db_path)):
+        log.warning("%s: incomplete or unreadable database, rebuilding it", db_path)
+        db_path.unlink()
+        for suffix in ("-journal", "-wal", "-shm"):
+            Path(str(db_path) + suffix).unlink(missing_ok=True)
+        steps.forget("features", "matching", "mapping")
+    elif db_path.exists() and not (
+        steps.done("matching", mapping_key) and steps.done("mapping", mapping_key)
+    ):
+        with open_database(db_path) as db:
+            db.clear_matches()
+            db.clear_two_view_geometries()
+        steps.forget("matching", "mapping")
+
+
+def reconstruct(
+    frames: Sequence[tuple[int, str | os.PathLike[str]]],
+    work_dir: str | os.PathLike[str],
+    conf: SfMConfig,
+    camera: Camera | None = None,
+) -> ClipPoses:
+    """Pose a clip's frames by structure from motion, then localise the frames left out.
+
+    Args:
+        frames: ``(frame number, image path)`` of the clip's frames.
+        work_dir: folder for the database, the models and the state (reused when resuming).
+        conf: settings.
+        camera: the frames' intrinsics, held fixed; ``None`` to guess and refine them.
+
+    Returns:
+        Poses in the reconstruction's frame (``units="reconstruction"``).
+
+    Raises:
+        SfMFailure: when no model could be reconstructed.
+        InputError: when a frame file is missing or unreadable.
+    """
+    work_dir = Path(work_dir)
+    items = frame_items(frames)
+    if not items:
+        raise SfMFailure("the clip has no frames")
+    frame_numbers = np.array(sorted(int(fn) for fn, _ in frames), dtype=np.int64)
+    key = conf.fingerprint(
+        None if camera is None else camera.to_dict(),
+        [(name, str(p)) for name, p in items],
+        step="features",
+    )
+    mapping_key = conf.fingerprint(step="mapping")
+    steps = StepLog(work_dir, key)
+    image_dir = work_dir / "images"
+    db_path = work_dir / "database.db"
+    models_dir = work_dir / "models"
+    names = link_images(items, image_dir)
+    _prepare_database(steps, db_path, mapping_key)
+    timings: dict[str, float] = {}
+
+    if not steps.done("features"):
+        t = time.perf_counter()
+        width, height = image_size(items[0][1])
+        if camera is not None and (camera.width, camera.height) != (width, height):
+            raise InputError(
+                items[0][1],
+                None,
+                f"frames of {camera.width}x{camera.height} pixels (the intrinsics' size)",
+                f"{width}x{height}",
+            )
+        extract_features(
+            db_path,
+            image_dir,
+            names,
+            initial_camera(conf, width, height) if camera is None else camera,
+            conf,
+            camera is not None,
+        )
+        steps.mark("features", time.perf_counter() - t)
+    timings["features"] = steps.seconds("features")
+    if not steps.done("matching", mapping_key):
+        t = time.perf_counter()
+        match_sequential(db_path, conf)
+        steps.mark("matching", time.perf_counter() - t, mapping_key)
+    timings["matching"] = steps.seconds("matching")
+    if not steps.done("mapping", mapping_key):
+        t = time.perf_counter()
+        keyframes = [n for i, n in enumerate(sorted(names)) if i % conf.map_every == 0]
+        run_mapping(
+            db_path, image_dir, keyframes, models_dir, conf, refine_intrinsics=camera is None
+        )
+        steps.mark("mapping", time.perf_counter() - t, mapping_key)
+    timings["mapping"] = steps.seconds("mapping")
+
+    models = load_models(models_dir)
+    ids = frame_image_ids(db_path)
+    if not models:
+        raise SfMFailure(
+            f"the {conf.mapper} mapper reconstructed no model from {len(items)} frames"
+        )
+    t = time.perf_counter()
+    poses, model_report = merge_models(models, ids, camera)
+    timings["merging"] = time.perf_counter() - t
+    missing = sorted(set(frame_numbers.tolist()) - set(ids))
+    if missing:
+        log.warning(
+            "%d frames have no features in the database (unreadable?), e.g. %s",
+            len(missing),
+            missing[:5],
+        )
+    poses = assemble_poses(
+        frame_numbers, posed_frames(poses), poses.points3d, poses.point_model_id, poses.camera
+    )
+    n_mapper = int(np.sum(poses.source == "mapper"))
+    log.info(
+        "mapper: %d of %d frames posed in %d models", n_mapper, len(frame_numbers), len(models)
+    )
+    report: dict[str, Any] = {
+        "models": model_report,
+        "mapper_posed": n_mapper,
+        "frames_without_features": len(missing),
+    }
+    if conf.localize:
+        t = time.perf_counter()
+        poses, report["localization"] = localize_unregistered(poses, db_path, conf)
+        timings["localization"] = time.perf_counter() - t
+    return dataclasses.replace(
+        poses, timings=timings, report=report, settings_hash=settings_hash(key, mapping_key)
+    )
