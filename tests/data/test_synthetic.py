@@ -9,18 +9,16 @@ import numpy as np
 import pytest
 
 from egoloc.cli import main
-from egoloc.data.ego4d import (
-    link_vq3d_to_vq2d,
-    load_intrinsics,
-    load_mapping,
-    load_renderings,
-    load_vq2d,
-    load_vq3d,
-)
+from egoloc.data.ego4d.intrinsics import load_intrinsics
+from egoloc.data.ego4d.mapping import link_vq3d_to_vq2d, load_mapping
+from egoloc.data.ego4d.renderings import load_renderings
+from egoloc.data.ego4d.vq2d import load_vq2d
+from egoloc.data.ego4d.vq3d import load_vq3d
 from egoloc.data.manifest import Manifest
-from egoloc.data.synthetic.export import WorldSettings, generate_world
+from egoloc.data.synthetic.export import generate_world
 from egoloc.data.synthetic.queries import visible_mask
 from egoloc.data.synthetic.scene import SceneSettings
+from egoloc.data.synthetic.settings import WorldSettings
 from egoloc.data.synthetic.truth import load_clip_truth, load_world, query_object
 from egoloc.errors import InputError
 from egoloc.geometry.pose import invert_pose, transform_points
@@ -187,19 +185,24 @@ def test_response_tracks_match_rendered_visibility(world: Manifest) -> None:
 def test_3d_boxes_project_onto_the_rendered_object(world: Manifest) -> None:
     vq3d = load_vq3d(world.vq3d)
     checked = 0
+    vq2d = {q.key: q for q in load_vq2d(world.vq2d).queries}
     for q in vq3d.queries:
         oid = query_object(world, q.key)
         truth = load_clip_truth(world, q.key.clip_uid)
         obj = truth.object(oid)
-        np.testing.assert_allclose(q.box1.center_scan, obj.centre, atol=1e-9)
+        # where the object rests during the response track (it may move later)
+        at = truth.object_centre(oid, vq2d[q.key].response_track[-1].frame_number)
+        np.testing.assert_allclose(q.box1.center_scan, at, atol=1e-9)
         np.testing.assert_allclose(q.box1.size, obj.size)
-        assert 0 < np.linalg.norm(q.box2.center_scan - obj.centre) < 0.15  # a second annotator
+        assert 0 < np.linalg.norm(q.box2.center_scan - at) < 0.15  # a second annotator
         np.testing.assert_allclose(q.box2.size, obj.size, rtol=0.35)
         well = np.flatnonzero(truth.visible_fraction[:, oid - 1] >= 0.9)
         assert len(well)
         for f in well:
             c = truth.camera.project(
-                transform_points(invert_pose(truth.T_world_cam[f]), obj.centre)
+                transform_points(
+                    invert_pose(truth.T_world_cam[f]), truth.object_centre(oid, int(f))
+                )
             )
             x1, y1, x2, y2 = truth.all_boxes[f, oid - 1]
             assert x1 <= c[0] <= x2 and y1 <= c[1] <= y2, (q.key, f)

@@ -96,7 +96,8 @@ def test_a_free_table_too_long_for_its_room_is_redrawn() -> None:
     """Scene 11 of world seed 1002 draws free-standing tables longer than its 3.84 m room
     leaves a walkway for (the layout used to fail inside numpy); it is made, and whatever
     stands off the walls keeps 1.3 m around it."""
-    from egoloc.data.synthetic.export import WorldSettings, world_scene
+    from egoloc.data.synthetic.export import world_scene
+    from egoloc.data.synthetic.settings import WorldSettings
 
     scene = world_scene(1002, 11, WorldSettings(scenes=12))
     length, width = scene.room_size[:2]

@@ -5,9 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from egoloc.data.synthetic.export import WorldSettings, generate_world
+from egoloc.data.synthetic.export import generate_world
+from egoloc.data.synthetic.settings import WorldSettings
 from egoloc.data.synthetic.truth import centre_errors, load_clip_truth, load_world
-from egoloc.geometry.sfm import SfMConfig, reconstruct
+from egoloc.geometry.sfm.config import SfMConfig
+from egoloc.geometry.sfm.reconstruction import reconstruct
 
 
 @pytest.mark.slow

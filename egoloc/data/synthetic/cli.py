@@ -10,7 +10,8 @@ from __future__ import annotations
 
 import argparse
 
-from egoloc.data.synthetic.export import DIFFICULTIES, WorldSettings, generate_world
+from egoloc.data.synthetic.export import generate_world
+from egoloc.data.synthetic.settings import DIFFICULTIES, WorldSettings
 from egoloc.errors import InputError
 
 

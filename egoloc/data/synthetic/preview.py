@@ -1,7 +1,8 @@
 """``egoloc show-world``: a picture of a synthetic dataset's clip.
 
 Left, a top-down map of the room (scan frame, metres): furniture footprints, every object
-(queried ones starred, look-alike distractors outlined in orange), the clip's camera path
+(queried ones starred, look-alike distractors outlined in orange; an object that moves during
+the clip has its later places dashed, arrows in order), the clip's camera path
 coloured by time with viewing directions, and the reference renderings' camera centres.
 Right, a few frames of the clip with the ground-truth boxes of visible objects and, last,
 the depth map of one of them.
@@ -25,7 +26,7 @@ import numpy as np  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
 from matplotlib.patches import Polygon, Rectangle  # noqa: E402
 
-from egoloc.data.ego4d import load_renderings  # noqa: E402
+from egoloc.data.ego4d.renderings import load_renderings  # noqa: E402
 from egoloc.data.manifest import Manifest  # noqa: E402
 from egoloc.data.synthetic.truth import ClipTruth, load_clip_truth, load_world  # noqa: E402
 from egoloc.errors import InputError  # noqa: E402
@@ -67,6 +68,11 @@ def draw_map(
         ax.text(
             o.centre[0], o.centre[1] + 0.12, str(o.object_id), fontsize=6, ha="center", zorder=6
         )
+        for a, b in zip(o.placements[:-1], o.placements[1:], strict=True):
+            poly = _footprint(b.centre, o.size, b.yaw)
+            ax.add_patch(Polygon(poly, closed=True, fill=False, ls="--", lw=1.0, zorder=3))
+            (xa, ya), (xb, yb) = a.centre[:2], b.centre[:2]
+            ax.annotate("", (xb, yb), (xa, ya), arrowprops={"arrowstyle": "->", "lw": 0.8})
     eye = truth.T_world_cam[:, :3, 3]
     t = np.arange(len(eye))
     ax.plot(eye[:, 0], eye[:, 1], color="0.6", lw=0.8, zorder=2)
@@ -98,6 +104,7 @@ def draw_map(
         Line2D([], [], marker="s", ls="", mfc="#5fb85f", mec="k", label="object"),
         Line2D([], [], marker="s", ls="", mfc="#ffd08a", mec="#ff8c00", label="look-alike"),
         Line2D([], [], marker="*", ls="", ms=11, color="red", mec="k", label="queried"),
+        Line2D([], [], marker="s", ls="", mfc="none", mec="k", label="moved there later"),
         Line2D([], [], marker="o", ls="-", ms=4, color="#21918c", label="camera path"),
         Line2D([], [], marker="^", ls="", mfc="#3070ff", mec="k", label="reference rendering"),
     ]

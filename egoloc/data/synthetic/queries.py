@@ -10,6 +10,8 @@ A query asks for one (non-distractor) object at a query frame ``q``:
   (visible fraction at least ``crop_fraction``, box sides at least ``crop_min_side`` times
   the image's smaller side).
 
+An object that moves during the clip (:mod:`egoloc.data.synthetic.moves`) is asked for by
+its own queries, drawn from the same options (:func:`candidate_queries`, :func:`draw_query`).
 Boxes are ``x1, y1, x2, y2`` pixels (:mod:`egoloc.data.synthetic.render`).
 """
 
@@ -49,6 +51,7 @@ class Query:
         track_boxes: their boxes, shape ``(K, 4)``.
         crop_frame: the visual crop's frame (after ``query_frame``).
         crop_box: the visual crop's box, shape ``(4,)``.
+        moved: the object moves during the clip (:mod:`egoloc.data.synthetic.moves`).
     """
 
     object_id: int
@@ -57,6 +60,7 @@ class Query:
     track_boxes: np.ndarray
     crop_frame: int
     crop_box: np.ndarray
+    moved: bool = False
 
 
 def _sides(boxes: np.ndarray) -> np.ndarray:
@@ -79,6 +83,24 @@ def visible_mask(
         Boolean mask, shape ``(F, N)``.
     """
     return (fractions >= rules.min_fraction) & (_sides(boxes) >= rules.min_side)
+
+
+def crop_mask(
+    boxes: np.ndarray, fractions: np.ndarray, image_side: float, rules: QueryRules = QueryRules()
+) -> np.ndarray:
+    """Frames where each object is well enough visible for a visual crop.
+
+    Args:
+        boxes: per-frame object boxes, shape ``(F, N, 4)`` (NaN when unseen).
+        fractions: visible fractions, shape ``(F, N)``.
+        image_side: the image's smaller side in pixels.
+        rules: the thresholds.
+
+    Returns:
+        Boolean mask, shape ``(F, N)``.
+    """
+    big = _sides(boxes) >= rules.crop_min_side * image_side
+    return (fractions >= rules.crop_fraction) & big
 
 
 def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
@@ -111,8 +133,7 @@ def candidate_queries(
     """
     k = object_id - 1
     vis = visible_mask(boxes[:, k], fractions[:, k], rules)
-    big = _sides(boxes[:, k]) >= rules.crop_min_side * image_side
-    good = (fractions[:, k] >= rules.crop_fraction) & big
+    good = crop_mask(boxes[:, k], fractions[:, k], image_side, rules)
     runs = _runs(vis)
     out = []
     n = len(vis)
@@ -162,12 +183,36 @@ def select_queries(
             if not cands:
                 del options[o]
                 continue
-            (start, stop), frames, crops = cands[int(rng.integers(0, len(cands)))]
-            used.add((o, start))
-            q = int(frames[int(rng.integers(0, len(frames)))])
-            after = crops[crops > q]
-            c = int(after[int(rng.integers(0, len(after)))])
-            k = o - 1
-            track = np.arange(start, stop)
-            queries.append(Query(o, q, track, boxes[track, k].copy(), c, boxes[c, k].copy()))
+            option = cands[int(rng.integers(0, len(cands)))]
+            used.add((o, option[0][0]))
+            queries.append(draw_query(o, option, boxes, rng))
     return queries
+
+
+def draw_query(
+    object_id: int,
+    option: tuple[tuple[int, int], list[int], np.ndarray],
+    boxes: np.ndarray,
+    rng: np.random.Generator,
+    moved: bool = False,
+) -> Query:
+    """The query of one of :func:`candidate_queries`' options: a query frame drawn from its
+    frames, then a crop frame from its crop frames after that.
+
+    Args:
+        object_id: the object.
+        option: ``((start, stop), query_frames, crop_frames)``.
+        boxes: per-frame boxes of all objects, shape ``(F, N, 4)``.
+        rng: random source.
+        moved: the :attr:`Query.moved` flag.
+
+    Returns:
+        The :class:`Query`.
+    """
+    (start, stop), frames, crops = option
+    q = int(frames[int(rng.integers(0, len(frames)))])
+    after = crops[crops > q]
+    c = int(after[int(rng.integers(0, len(after)))])
+    k = object_id - 1
+    track = np.arange(start, stop)
+    return Query(object_id, q, track, boxes[track, k].copy(), c, boxes[c, k].copy(), moved)

@@ -21,12 +21,17 @@ Object statistics per frame (object ``k`` has id ``k``, index ``k - 1``):
 * ``boxes``: ``x1, y1, x2, y2`` of its visible pixels as pixel edges (a single pixel at
   column ``i``, row ``j`` gives ``(i, j, i + 1, j + 1)``), NaN when not visible.
 
+An object can be put elsewhere between frames (:meth:`Renderer.place`: an object that moves,
+:mod:`~egoloc.data.synthetic.moves`), and a frame's rendering can be probed for how boxes that
+are not in it would show (:meth:`Renderer.probe`).
+
 :func:`apply_sensor` then turns the clean rendering into a camera image: exposure gain,
 vignetting, a linear motion blur, sensor noise and 8-bit quantisation.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from dataclasses import dataclass
 
@@ -70,7 +75,7 @@ class RenderResult:
         return self.visible / np.maximum(self.unoccluded, 1)
 
 
-def _edge_points(box: Box) -> np.ndarray:
+def edge_points(box: Box) -> np.ndarray:
     """Corners and points along the 12 edges of a box in the world, shape ``(P, 3)``."""
     c = box.corners()  # index 4 i + 2 j + k for signs (i, j, k)
     pts = [c]
@@ -80,6 +85,18 @@ def _edge_points(box: Box) -> np.ndarray:
             if not a & bit:
                 pts.append(c[a] + s * (c[a | bit] - c[a]))
     return np.concatenate(pts)
+
+
+def _face_normals(box: Box) -> np.ndarray:
+    """World normals of a box's six faces (the room's point inwards), shape ``(6, 3)``."""
+    R = box.rotation
+    out = np.zeros((6, 3))
+    for face in range(6):
+        axis, side = divmod(face, 2)
+        n = np.zeros(3)
+        n[axis] = 1.0 if side else -1.0
+        out[face] = R @ (-n if box.kind == "room" else n)
+    return out
 
 
 class Renderer:
@@ -107,8 +124,19 @@ class Renderer:
         self.room = scene.boxes[0]
         self.others = scene.boxes[1:]
         self.n_objects = len(scene.objects)
-        self._samples = np.stack([_edge_points(b) for b in self.others]) if self.others else None
+        self._samples = np.stack([edge_points(b) for b in self.others]) if self.others else None
+        self._index = {b.object_id: i for i, b in enumerate(self.others) if b.object_id}
         self._build_atlas()
+
+    def place(self, object_id: int, centre: np.ndarray, yaw: float) -> None:
+        """Put an object somewhere else (its box and textures, another centre ``(3,)`` and
+        yaw): the frames rendered next show it there."""
+        bi = self._index[object_id]
+        box = dataclasses.replace(self.others[bi], centre=np.asarray(centre, float), yaw=float(yaw))
+        self.others = (*self.others[:bi], box, *self.others[bi + 1 :])
+        assert self._samples is not None
+        self._samples[bi] = edge_points(box)
+        self._tile_normal[:, 6 * (bi + 1) : 6 * (bi + 2)] = _face_normals(box).T
 
     # ------------------------------------------------------------------ textures
 
@@ -141,14 +169,10 @@ class Renderer:
         extents = np.zeros((len(tiles), 2))  # metres along u, v
         normals = np.zeros((len(tiles), 3))
         for bi, box in enumerate(self.scene.boxes):
-            R = box.rotation
             for face in range(6):
-                axis, side = divmod(face, 2)
-                u, v = FACE_UV_AXES[axis]
+                u, v = FACE_UV_AXES[face // 2]
                 extents[6 * bi + face] = (box.size[u], box.size[v])
-                n = np.zeros(3)
-                n[axis] = 1.0 if side else -1.0
-                normals[6 * bi + face] = R @ (-n if box.kind == "room" else n)
+            normals[6 * bi : 6 * bi + 6] = _face_normals(box)
         self._tile_origin = np.ascontiguousarray(offsets.T, np.float32)  # (2, T): x, y
         self._tile_size = np.ascontiguousarray(sizes.T, np.float32)  # (2, T): w, h
         self._tile_scale = np.ascontiguousarray((sizes / extents).T, np.float32)  # texels/m
@@ -157,18 +181,22 @@ class Renderer:
 
     # ------------------------------------------------------------------ casting
 
-    def _screen_rects(self, T_world_cam: np.ndarray) -> list[tuple[int, int, int, int] | None]:
-        """Per non-room box: ``(x0, y0, x1, y1)`` pixel index bounds to test, or None (culled)."""
-        if self._samples is None:
+    def _screen_rects(
+        self, T_world_cam: np.ndarray, samples: np.ndarray | None = None
+    ) -> list[tuple[int, int, int, int] | None]:
+        """Per non-room box (or per box of ``samples``, their :func:`edge_points` ``(B, P,
+        3)``): ``(x0, y0, x1, y1)`` pixel index bounds to test, or None (culled)."""
+        samples = self._samples if samples is None else samples
+        if samples is None:
             return []
         R, c = T_world_cam[:3, :3], T_world_cam[:3, 3]
-        cam = (self._samples - c) @ R  # (B, P, 3) camera frame
+        cam = (samples - c) @ R  # (B, P, 3) camera frame
         z = cam[..., 2]
         w, h = self.camera.width, self.camera.height
         rects: list[tuple[int, int, int, int] | None] = []
         in_front = z > NEAR
         px = self.camera.project(np.where(in_front[..., None], cam, 1.0))
-        for b in range(len(self.others)):
+        for b in range(len(samples)):
             if not in_front[b].any():
                 rects.append(None)
                 continue
@@ -182,6 +210,55 @@ class Renderer:
             rects.append((x0, y0, x1, y1) if x1 > x0 and y1 > y0 else None)
         return rects
 
+    def _directions(self, T_world_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(centre (3,), world ray directions (3, H, W), their inverse)`` of a pose."""
+        T = np.asarray(T_world_cam, np.float64)
+        h, w = self.camera.height, self.camera.width
+        d = (T[:3, :3].astype(np.float32) @ self.rays).reshape(3, h, w)
+        return T[:3, 3], d, _safe_inverse(d)
+
+    def probe(
+        self,
+        T_world_cam: np.ndarray,
+        boxes: list[Box],
+        samples: np.ndarray,
+        depth: np.ndarray,
+        ids: np.ndarray,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """How boxes that are not in the scene would show in a frame rendered from a pose, each
+        as its object (``Box.object_id``) put there: its pixels are those in front of the
+        frame's depth, or on that object itself (which it replaces).
+
+        Args:
+            T_world_cam: the frame's pose, shape ``(4, 4)``.
+            boxes: the boxes, ``B`` of them.
+            samples: their :func:`edge_points`, shape ``(B, P, 3)``.
+            depth: the frame's :attr:`RenderResult.depth` from this renderer.
+            ids: the frame's :attr:`RenderResult.ids`.
+
+        Returns:
+            ``(in_view (B,), visible (B,), unoccluded (B,), boxes (B, 4))``: ``in_view`` False
+            where the box is outside the view test of :meth:`render` (so without a pixel);
+            the others as in :class:`RenderResult`.
+        """
+        c, d, inv = self._directions(T_world_cam)
+        rects = self._screen_rects(np.asarray(T_world_cam, np.float64), samples)
+        n = len(boxes)
+        in_view = np.array([r is not None for r in rects], bool)
+        visible, unoccluded = np.zeros(n, np.int32), np.zeros(n, np.int32)
+        out = np.full((n, 4), np.nan, np.float32)
+        for k, (box, rect) in enumerate(zip(boxes, rects, strict=True)):
+            if rect is None:
+                continue
+            x0, y0, x1, y1 = rect
+            t_near, hit = _slab(box, c, d, inv, rect)[4:]
+            seen = hit & ((t_near < depth[y0:y1, x0:x1]) | (ids[y0:y1, x0:x1] == box.object_id))
+            unoccluded[k], visible[k] = np.count_nonzero(hit), np.count_nonzero(seen)
+            if visible[k]:
+                ys, xs = np.nonzero(seen)
+                out[k] = (xs.min() + x0, ys.min() + y0, xs.max() + x0 + 1, ys.max() + y0 + 1)
+        return in_view, visible, unoccluded, out
+
     def render(self, T_world_cam: np.ndarray) -> RenderResult:
         """Render the scene from one pose.
 
@@ -193,10 +270,8 @@ class Renderer:
             The :class:`RenderResult`.
         """
         T = np.asarray(T_world_cam, np.float64)
-        c = T[:3, 3]
         h, w = self.camera.height, self.camera.width
-        d = (T[:3, :3].astype(np.float32) @ self.rays).reshape(3, h, w)  # world directions
-        inv = _safe_inverse(d)
+        c, d, inv = self._directions(T)
 
         # the room, from inside: the nearest exit plane
         half = (self.room.size / 2.0).astype(np.float32)
@@ -217,23 +292,7 @@ class Renderer:
             if rect is None:
                 continue
             x0, y0, x1, y1 = rect
-            Rb = box.rotation.astype(np.float32)
-            ob = (Rb.T @ (c - box.centre)).astype(np.float32)
-            if box.yaw == 0.0:
-                dl, il = d[:, y0:y1, x0:x1], inv[:, y0:y1, x0:x1]
-            else:
-                dl = np.einsum("ji,jhw->ihw", Rb, d[:, y0:y1, x0:x1])
-                il = _safe_inverse(dl)
-            hb = (box.size / 2.0).astype(np.float32)
-            lo = [(-hb[a] - ob[a]) * il[a] for a in range(3)]
-            hi = [(hb[a] - ob[a]) * il[a] for a in range(3)]
-            mn = [np.minimum(lo[a], hi[a]) for a in range(3)]
-            t_near = np.maximum(np.maximum(mn[0], mn[1]), mn[2])
-            t_far = np.minimum(
-                np.minimum(np.maximum(lo[0], hi[0]), np.maximum(lo[1], hi[1])),
-                np.maximum(lo[2], hi[2]),
-            )
-            hit = (t_near <= t_far) & (t_near > NEAR)
+            ob, dl, hb, mn, t_near, hit = _slab(box, c, d, inv, rect)
             if box.object_id:
                 unoccluded[box.object_id - 1] = int(np.count_nonzero(hit))
             closer = hit & (t_near < depth[y0:y1, x0:x1])
@@ -323,6 +382,42 @@ class Renderer:
             got = cv2.remap(atlas, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
             flat[sel] = got.reshape(-1, 3)[: len(sel)]
         return out
+
+
+def _slab(
+    box: Box, c: np.ndarray, d: np.ndarray, inv: np.ndarray, rect: tuple[int, int, int, int]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[np.ndarray], np.ndarray, np.ndarray]:
+    """Slab test of the rays of a pixel rectangle against a box, in the box's frame.
+
+    Args:
+        box: the box.
+        c: the camera centre, shape ``(3,)``.
+        d: world ray directions, shape ``(3, H, W)``; ``inv`` their :func:`_safe_inverse`.
+        rect: ``(x0, y0, x1, y1)`` pixel index bounds.
+
+    Returns:
+        ``(origin (3,), directions (3, h, w), half sizes (3,), per-axis entry parameters (3
+        arrays (h, w)), t_near (h, w), hit (h, w))``, directions and origin in the box's frame.
+    """
+    x0, y0, x1, y1 = rect
+    Rb = box.rotation.astype(np.float32)
+    ob = (Rb.T @ (c - box.centre)).astype(np.float32)
+    if box.yaw == 0.0:
+        dl, il = d[:, y0:y1, x0:x1], inv[:, y0:y1, x0:x1]
+    else:
+        dl = np.einsum("ji,jhw->ihw", Rb, d[:, y0:y1, x0:x1])
+        il = _safe_inverse(dl)
+    hb = (box.size / 2.0).astype(np.float32)
+    lo = [(-hb[a] - ob[a]) * il[a] for a in range(3)]
+    hi = [(hb[a] - ob[a]) * il[a] for a in range(3)]
+    mn = [np.minimum(lo[a], hi[a]) for a in range(3)]
+    t_near = np.maximum(np.maximum(mn[0], mn[1]), mn[2])
+    t_far = np.minimum(
+        np.minimum(np.maximum(lo[0], hi[0]), np.maximum(lo[1], hi[1])),
+        np.maximum(lo[2], hi[2]),
+    )
+    hit = (t_near <= t_far) & (t_near > NEAR)
+    return ob, dl, hb, mn, t_near, hit
 
 
 _MAP_WIDTH = 512

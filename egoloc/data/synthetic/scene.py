@@ -445,14 +445,27 @@ def _palette(rng: np.random.Generator) -> np.ndarray:
     )
 
 
-def _place(
+def resting_pose(
     rng: np.random.Generator,
     size: np.ndarray,
     surfaces: list[Surface],
     placed: list[tuple[np.ndarray, float, str]],
     footprints: list[tuple[float, float, float, float]],
 ) -> tuple[np.ndarray, float, Surface] | None:
-    """A resting pose for an object of ``size``, free of the objects already placed."""
+    """A resting pose for an object on one of ``surfaces``, free of the objects already
+    placed (then added to ``placed``), or None when 40 draws found none.
+
+    Args:
+        rng: random source.
+        size: the object's full extents, shape ``(3,)``.
+        surfaces: where it may rest.
+        placed: ``(footprint centre [x, y, surface z] (3,), radius, support)`` of the objects
+            already placed.
+        footprints: furniture footprints ``(x0, y0, x1, y1)`` (floor spots keep off them).
+
+    Returns:
+        ``(centre (3,), yaw, surface)``.
+    """
     radius = float(np.hypot(size[0], size[1]) / 2.0)
     fitting = [
         s
@@ -539,7 +552,7 @@ def make_scene(rng: np.random.Generator, settings: SceneSettings = SceneSettings
                 shift = rng.choice([-1.0, 1.0]) * rng.uniform(25.0, 50.0)
                 palette = np.stack([tx.tint(c, shift, rng.uniform(0.8, 1.2)) for c in palette])
         candidates = [s for s in surfaces if s.kind in kinds]
-        spot = _place(rng, size, candidates, placed, footprints)
+        spot = resting_pose(rng, size, candidates, placed, footprints)
         if spot is None:
             continue
         centre, yaw, surface = spot
