@@ -252,10 +252,13 @@ class DepthNet(nn.Module):
         self.arch = arch
         self.layers = spec.layers
         self.max_depth = float(spec.max_depth if max_depth is None else max_depth)
-        self.pretrained = timm.create_model(
+        # timm builds the ViT by name and types it as a plain nn.Module: its parts
+        # (patch_embed, pos_embed, blocks, norm) are not known to the type checker.
+        encoder: Any = timm.create_model(
             spec.encoder, pretrained=False, num_classes=0, img_size=518
         )
-        self.depth_head = _DPTHead(self.pretrained.embed_dim, spec.features, spec.out_channels)
+        self.pretrained = encoder
+        self.depth_head = _DPTHead(encoder.embed_dim, spec.features, spec.out_channels)
 
     def _pos_embed(self, grid: tuple[int, int]) -> torch.Tensor:
         """The (1, 1 + gh * gw, D) position embeddings resampled to a (gh, gw) patch grid."""
@@ -311,10 +314,10 @@ class DepthNet(nn.Module):
             raise ValueError(f"expected an (H, W, 3) uint8 image, got {image.shape} {image.dtype}")
         h, w = image.shape[:2]
         in_h, in_w = network_input_size(h, w, input_size)
-        x = cv2.resize(
+        resized = cv2.resize(
             image.astype(np.float32) / 255.0, (in_w, in_h), interpolation=cv2.INTER_CUBIC
         )
-        x = (x - np.asarray(IMAGENET_MEAN, np.float32)) / np.asarray(IMAGENET_STD, np.float32)
+        x = (resized - np.asarray(IMAGENET_MEAN, np.float32)) / np.asarray(IMAGENET_STD, np.float32)
         device = next(self.parameters()).device
         batch = torch.from_numpy(np.ascontiguousarray(x.transpose(2, 0, 1)))[None].to(device)
         self.eval()
@@ -365,7 +368,10 @@ def network_input_size(height: int, width: int, input_size: int | None) -> tuple
     "lower bound" resize); without it, each side of the frame itself is rounded (at least 14).
     """
     if input_size is None:
-        return tuple(max(PATCH_SIZE, round(s / PATCH_SIZE) * PATCH_SIZE) for s in (height, width))
+        return (
+            max(PATCH_SIZE, round(height / PATCH_SIZE) * PATCH_SIZE),
+            max(PATCH_SIZE, round(width / PATCH_SIZE) * PATCH_SIZE),
+        )
     scale = input_size / min(height, width)
     out = []
     for s in (height * scale, width * scale):

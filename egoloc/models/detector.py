@@ -183,6 +183,9 @@ class TimmFPN(nn.Module):
         super().__init__()
         import timm  # only the timm backbones need it
 
+        # timm's features_only wrappers are typed as a plain nn.Module (their ``feature_info``
+        # is unknown to the type checker)
+        probe: Any
         try:
             probe = timm.create_model(name, pretrained=False, features_only=True)
         except RuntimeError as e:  # unknown model name
@@ -197,11 +200,12 @@ class TimmFPN(nn.Module):
                 levels,
             )
         indices = tuple(reductions.index(r) for r in wanted)
-        self.body = timm.create_model(
+        body: Any = timm.create_model(
             name, pretrained=False, features_only=True, out_indices=indices
         )
+        self.body = body
         self.fpn = FeaturePyramidNetwork(
-            self.body.feature_info.channels(), out_channels, extra_blocks=LastLevelMaxPool()
+            body.feature_info.channels(), out_channels, extra_blocks=LastLevelMaxPool()
         )
         self.out_channels = out_channels
 

@@ -92,7 +92,8 @@ def draw_map(
     )
     if len(rendering_centres):
         ax.scatter(
-            *rendering_centres[:, :2].T,
+            rendering_centres[:, 0],
+            rendering_centres[:, 1],
             marker="^",
             s=22,
             color="#3070ff",

@@ -346,7 +346,8 @@ def make_trajectory(
         total = float(seg.sum())
         n_walk = max(1, int(np.ceil(total / (motion.walk_speed * dt))))
         cum = np.concatenate([[0.0], np.cumsum(seg)])
-        glance_left, glance_target = 0, None
+        glance_left = 0
+        glance_target: np.ndarray | None = None
         for k in range(1, n_walk + 1):
             if len(poses) >= n_frames:
                 break
@@ -363,6 +364,7 @@ def make_trajectory(
                 pick = places[int(rng.integers(0, len(places)))]
                 glance_target = pick.targets[int(rng.integers(0, len(pick.targets)))]
             if glance_left > 0:
+                assert glance_target is not None  # set with glance_left
                 target = glance_target
                 glance_left -= 1
             else:
