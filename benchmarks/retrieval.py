@@ -6,7 +6,10 @@ shipped model was trained and validated on), with the shipped retrieval model (o
 
 - ``selected_precision``: per selection strategy, the fraction of selected response frames whose
   box holds the query's object (IoU >= 0.5 with the object's true box in that frame), over every
-  query; also how many frames and queries each strategy selected;
+  query; also how many frames and queries each strategy selected. ``default`` is the pipeline's
+  own selection, the clip-level decision (:mod:`egoloc.stages.consensus`) on the clip's poses
+  (posed and registered as the pipeline does, cached in the work folder); the others are the
+  per-frame strategies of :mod:`egoloc.retrieval.peaks` with their default settings;
 - speed, measured in one run on one machine over the first ``--speed-frames`` frames of one
   clip: ``floor_s_per_frame`` (the bare detector forward on frames already in memory, the
   floor), ``one_query_s_per_frame`` (:func:`score_clip` with one query: frame reading, crop,
@@ -23,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import logging
 import sys
@@ -45,9 +49,12 @@ from egoloc.data.synthetic.export import generate_world
 from egoloc.data.synthetic.settings import WorldSettings
 from egoloc.data.synthetic.truth import load_clip_truth, query_object
 from egoloc.models.module import DEFAULT_CHECKPOINT, SHIPPED_MODEL_SEEDS, RetrievalModel
+from egoloc.pipeline import Dataset, PipelineConfig, clip_poses
 from egoloc.retrieval.peaks import STRATEGIES, PeakConfig
-from egoloc.retrieval.result import select_responses
+from egoloc.retrieval.result import QueryResponse, select_responses
 from egoloc.retrieval.scoring import ScoringConfig, model_identity, score_clip
+from egoloc.stages.consensus import decide
+from egoloc.stages.localize import query_depth
 from egoloc.stages.models import load_models
 from egoloc.utils.io import write_json
 
@@ -55,11 +62,10 @@ log = logging.getLogger("egoloc.benchmarks.retrieval")
 IOU = 0.5
 
 
-WORLD = WorldSettings(
-    scenes=3, clips_per_scene=1, frames=150, queries_per_clip=6, renderings_per_scan=0
-)
+WORLD = WorldSettings(scenes=3, clips_per_scene=1, frames=150, queries_per_clip=6)
 """The default world: three rooms of one 150-frame clip, 6 queries a clip (at least 4 are needed
-for the speed run), no reference renderings (they play no part here)."""
+for the speed run), with the reference renderings that register the poses in metres (the
+clip-level decision's distances)."""
 MEASURED = tuple(s for s in STRATEGIES if s != "gt_track_boxes")
 """The strategies whose selection precision is measured (the boxes oracle selects the true
 boxes: 1 by construction)."""
@@ -81,14 +87,45 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
+def _decided(
+    dataset: Dataset,
+    clip: str,
+    queries: list[VQ2DQuery],
+    responses: list[QueryResponse],
+    work: Path,
+) -> list[QueryResponse]:
+    """The pipeline's default selection of a clip's queries: the clip-level decision."""
+    config = PipelineConfig()
+    poses = clip_poses(dataset, clip, work, config.sfm)
+    read = functools.partial(dataset.frames.read, clip)
+    depth, reader = query_depth(config.localization, poses, read)
+    return [
+        decide(
+            r,
+            poses,
+            depth,
+            config.consensus,
+            crop=(q.visual_crop.frame_number, q.visual_crop.xyxy),
+            read_image=reader,
+        ).response
+        for q, r in zip(queries, responses, strict=True)
+    ]
+
+
 def selection_figures(
-    manifest: Any, queries: list[VQ2DQuery], model: RetrievalModel, scoring: ScoringConfig
+    manifest: Any,
+    queries: list[VQ2DQuery],
+    model: RetrievalModel,
+    scoring: ScoringConfig,
+    work: Path,
 ) -> dict[str, Any]:
     """Score every clip once; per strategy, count selected frames that hold the object."""
     model_id = model_identity(model)
-    hits = dict.fromkeys(MEASURED, 0)
-    selected = dict.fromkeys(MEASURED, 0)
-    answered = dict.fromkeys(MEASURED, 0)
+    names = ("default", *MEASURED)
+    hits = dict.fromkeys(names, 0)
+    selected = dict.fromkeys(names, 0)
+    answered = dict.fromkeys(names, 0)
+    dataset = Dataset.from_manifest(manifest)
     clips = sorted({q.key.clip_uid for q in queries})
     for clip in tqdm(clips, desc="retrieval benchmark", unit="clip"):
         clip_queries = [q for q in queries if q.key.clip_uid == clip]
@@ -96,8 +133,11 @@ def selection_figures(
         responses = score_clip(
             model, manifest.frames, clip, clip_queries, scoring, model_id=model_id
         )
-        for strategy in MEASURED:
-            chosen = select_responses(responses, clip_queries, PeakConfig(strategy=strategy))
+        for strategy in names:
+            if strategy == "default":
+                chosen = _decided(dataset, clip, clip_queries, responses, work)
+            else:
+                chosen = select_responses(responses, clip_queries, PeakConfig(strategy=strategy))
             for q, r in zip(clip_queries, chosen, strict=True):
                 column = query_object(manifest, q.key) - 1
                 picked = r.selected
@@ -109,9 +149,7 @@ def selection_figures(
                         iou = box_iou(torch.tensor([s.box]), torch.tensor(true[None]).float())
                         hits[strategy] += bool(iou.item() >= IOU)
     return {
-        "selected_precision": {
-            s: (hits[s] / selected[s] if selected[s] else None) for s in MEASURED
-        },
+        "selected_precision": {s: (hits[s] / selected[s] if selected[s] else None) for s in names},
         "selected_frames": selected,
         "queries_with_selection": answered,
         "queries": len(queries),
@@ -207,7 +245,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         scoring = ScoringConfig(
             batch_size=args.batch_size, num_workers=args.num_workers, progress=False
         )
-        figures = selection_figures(manifest, queries, model, scoring)
+        figures = selection_figures(manifest, queries, model, scoring, work / "work")
         figures |= speed_figures(manifest, queries, model, scoring, args.repeats, args.speed_frames)
     out = {
         "benchmark": "retrieval",

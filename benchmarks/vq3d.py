@@ -1,7 +1,15 @@
 """VQ3D end to end on a synthetic world made from a seed: the official metrics of the default
 configuration and of one faithful to the paper, and the time per clip of each stage; then the
 default given the true response track and its boxes (``true_2d``, an oracle of the 2D stage:
-what poses, depth and aggregation reach on their own).
+what poses, depth and aggregation reach on their own), and one row per part of the clip-level
+decision (``per_frame``: the peak windows it replaces; ``consensus``: the 3D consensus without
+the visual crop's place; ``default`` adds it).
+
+Per configuration the JSON also has, from the world's truth (:mod:`egoloc.diagnostics`): the
+median L2 and the answers over 1 m (``median_l2``, ``over_1m``), the queries in each failure
+class (``classes``: wrong object, right object but off, no depth, no pose, not found), and the
+same figures for the queries whose object was carried during the clip (``moved``) and the
+others (``unmoved``).
 
     python benchmarks/vq3d.py --seed 0 --json vq3d.json [--depth-weights FILE]
 
@@ -25,15 +33,16 @@ from typing import Any
 
 import yaml
 
+from egoloc.ablation import run_figures
 from egoloc.cli import setup_logging
 from egoloc.data.manifest import Manifest
 from egoloc.data.synthetic.cli import add_world_arguments, world_settings
 from egoloc.data.synthetic.export import generate_world
 from egoloc.data.synthetic.settings import WorldSettings
-from egoloc.evaluation import evaluate
+from egoloc.geometry.consensus import ConsensusConfig
 from egoloc.geometry.sfm.config import SfMConfig
 from egoloc.models.module import DEFAULT_CHECKPOINT
-from egoloc.pipeline import Dataset, PipelineConfig, predictions_for, run_dataset
+from egoloc.pipeline import Dataset, PipelineConfig, run_dataset
 from egoloc.retrieval.peaks import PeakConfig
 from egoloc.stages.models import load_models
 from egoloc.utils.io import write_json
@@ -52,6 +61,7 @@ def paper_config(depth_available: bool) -> PipelineConfig:
     return PipelineConfig(
         sfm=SfMConfig(**conf["sfm"]),
         peaks=PeakConfig(**conf["peaks"]),
+        consensus=ConsensusConfig(**conf["consensus"]),
         localization=LocalizationConfig(**loc),
     )
 
@@ -86,6 +96,12 @@ def main(argv: list[str] | None = None) -> int:
         "true_2d": dataclasses.replace(
             default, peaks=dataclasses.replace(default.peaks, strategy="gt_track_boxes")
         ),
+        "per_frame": dataclasses.replace(
+            default, consensus=dataclasses.replace(default.consensus, enabled=False)
+        ),
+        "consensus": dataclasses.replace(
+            default, consensus=dataclasses.replace(default.consensus, crop_radius=0.0)
+        ),
     }
     out: dict[str, Any] = {
         "seed": args.seed,
@@ -104,7 +120,7 @@ def main(argv: list[str] | None = None) -> int:
     for name, config in configs.items():
         t = time.perf_counter()
         results = run_dataset(dataset, models, work / "work", config)
-        metrics = evaluate(dataset.vq3d, predictions_for(dataset, results)).metrics
+        metrics = run_figures(dataset, results)
         out[name] = metrics
         out[f"{name}_wall_s"] = time.perf_counter() - t
         if name == "default":
@@ -116,15 +132,23 @@ def main(argv: list[str] | None = None) -> int:
             out["clip_failures"] = {r.clip_uid: r.failure for r in results if r.failure}
         rows.append((name, metrics))
     print(f"VQ3D on a synthetic world (seed {args.seed}, {len(dataset.vq3d.queries)} queries)")
-    print(f"{'config':<10}{'Succ %':>9}{'Succ* %':>9}{'L2 m':>8}{'Angle':>8}{'QwP %':>8}")
+    print(
+        f"{'config':<10}{'Succ %':>9}{'Succ* %':>9}{'L2 m':>8}{'med':>7}{'>1m':>5}{'Angle':>8}"
+        f"{'QwP %':>8}  moved: Succ, L2, med   classes"
+    )
     for name, m in rows:
 
-        def f(v, d=2):
+        def f(v: Any, d: int = 2) -> str:
             return "-" if v is None else f"{v:.{d}f}"
 
+        mv = m.get("moved", {})
+        classes = ", ".join(f"{k} {n}" for k, n in m.get("classes", {}).items() if n)
         print(
             f"{name:<10}{f(m['succ']):>9}{f(m['succ_star']):>9}{f(m['l2'], 3):>8}"
-            f"{f(m['angle'], 3):>8}{f(m['qwp']):>8}"
+            f"{f(m.get('median_l2'), 3):>7}{m.get('over_1m', '-'):>5}"
+            f"{f(m['angle'], 3):>8}{f(m['qwp']):>8}  {mv.get('queries', 0)} q: "
+            f"{f(mv.get('succ'))}, {f(mv.get('mean_l2'), 3)}, {f(mv.get('median_l2'), 3)}   "
+            f"{classes}"
         )
     print("seconds per clip: " + ", ".join(f"{k} {v:.1f}" for k, v in out["s_per_clip"].items()))
     write_json(args.json, out)

@@ -20,6 +20,8 @@ pipeline:
     wlen: 50
     rel_height: 0.5
     strategy: last_peak
+  consensus:
+    enabled: false      # the paper decides per frame: no clip-level consensus
   localization:
     method: backproject
     aggregation: weighted

@@ -19,6 +19,15 @@ pipeline:
     rel_height: 0.5
     strategy: peak_window   # every peak and the frames around it scoring >= 0.8 x it
     window_ratio: 0.8
+  consensus:            # the clip-level decision (egoloc/stages/consensus.py) replaces the peaks
+    enabled: true
+    bandwidth: 0.25     # metres: candidates nearer than this are one place
+    min_score: 0.2
+    relative_sigma: 0.05
+    min_frames: 2
+    recency: 0.6        # the most recent place supported >= 0.6 x the best wins
+    max_gap: 5
+    crop_radius: 0.5    # the visual crop's own place recognises the object's cluster
   localization:
     method: backproject
     aggregation: weighted

@@ -17,6 +17,8 @@ pipeline:
     strategy: peak_window   # every sighting grown into its window of frames
     score_threshold: 0.5    # the head's decision boundary: a peak below it is no sighting
     window_ratio: 0.5
+  consensus:                # the clip decides: where the candidates agree in 3D
+    enabled: true           # (off: the per-frame sightings of the peaks above)
   localization:
     method: triangulate     # the box centres of the views, from the poses: no depth needed
     aggregation: weighted

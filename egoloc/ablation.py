@@ -7,7 +7,13 @@
   the frames of a peak window (:data:`MULTI_VIEW`);
 * ``depth``: the depth source (network, SfM points, true depth, true depth with scale or
   shift noise, random depth) and N-view triangulation of a peak window's views, without depth;
-* ``window``: ``peak_window`` selection for several thresholds.
+* ``window``: ``peak_window`` selection for several thresholds;
+* ``decision``: the clip-level decision (:mod:`egoloc.stages.consensus`) part by part: the
+  per-frame peak windows it replaces, the consensus alone (best supported, then most recent),
+  and with the visual crop's place recognising the object's cluster (the default).
+
+The per-frame rows (``strategy``, ``aggregation``, ``window``) turn the clip-level decision off,
+so that they measure what they name.
 
 Poses and retrieval scores are computed once per clip (the pipeline's caches); every row only
 re-runs peak selection and localisation, so a table costs seconds once the base run is done.
@@ -26,7 +32,14 @@ from pathlib import Path
 from typing import Any
 
 from egoloc.evaluation import evaluate
-from egoloc.pipeline import Dataset, PipelineConfig, default_peaks, predictions_for, run_dataset
+from egoloc.pipeline import (
+    ClipResult,
+    Dataset,
+    PipelineConfig,
+    default_peaks,
+    predictions_for,
+    run_dataset,
+)
 from egoloc.stages.models import Models, load_models
 from egoloc.utils.io import atomic_write, write_json
 
@@ -36,7 +49,16 @@ Variant = Callable[[PipelineConfig], PipelineConfig]
 
 
 def _peaks(**kw: Any) -> Variant:
-    return lambda c: dataclasses.replace(c, peaks=dataclasses.replace(c.peaks, **kw))
+    """A per-frame selection: the peak settings changed, the clip-level decision off."""
+    return lambda c: dataclasses.replace(
+        c,
+        peaks=dataclasses.replace(c.peaks, **kw),
+        consensus=dataclasses.replace(c.consensus, enabled=False),
+    )
+
+
+def _consensus(**kw: Any) -> Variant:
+    return lambda c: dataclasses.replace(c, consensus=dataclasses.replace(c.consensus, **kw))
 
 
 def _loc(**kw: Any) -> Variant:
@@ -85,9 +107,16 @@ TABLES: dict[str, list[tuple[str, Variant]]] = {
         (f"peak window, ratio {r}", _peaks(strategy="peak_window", window_ratio=r))
         for r in (0.5, 0.7, 0.8, 0.9)
     ],
+    "decision": [
+        ("per-frame peak windows (no clip decision)", _peaks()),
+        ("clip consensus, best supported", _consensus(crop_radius=0.0, recency=1.0)),
+        ("clip consensus, most recent supported", _consensus(crop_radius=0.0)),
+        ("clip consensus + the crop's place (default)", _consensus()),
+    ],
 }
 
-COLUMNS = ("succ", "succ_star", "l2", "angle", "qwp")
+COLUMNS = ("succ", "succ_star", "l2", "angle", "qwp", "median_l2", "over_1m", "classes")
+"""The table columns; the last three only with the synthetic truth (``-`` otherwise)."""
 
 
 def run_ablations(
@@ -119,17 +148,41 @@ def run_ablations(
                 rows.append({"variant": label, "skipped": "no depth weights given"})
                 continue
             results = run_dataset(dataset, models, work_dir, config)
-            metrics = evaluate(dataset.vq3d, predictions_for(dataset, results)).metrics
-            log.info("%s / %s: %s", table, label, metrics)
-            rows.append({"variant": label, **metrics})
+            row = {"variant": label, **run_figures(dataset, results)}
+            log.info("%s / %s: %s", table, label, row)
+            rows.append(row)
         out[table] = rows
     return out
+
+
+def run_figures(dataset: Dataset, results: list[ClipResult]) -> dict[str, Any]:
+    """The official metrics of a run; with the synthetic truth also the median L2, the
+    answers over 1 m and the failure classes (:mod:`egoloc.diagnostics`), all queries and
+    moved/unmoved apart."""
+    metrics: dict[str, Any] = dict(
+        evaluate(dataset.vq3d, predictions_for(dataset, results)).metrics
+    )
+    if dataset.manifest is None or dataset.manifest.ground_truth is None:
+        return metrics
+    from egoloc.diagnostics import class_counts, classify, l2_summary
+
+    _, per_query = classify(dataset, results)
+    counts = class_counts(per_query)
+    summary = l2_summary(per_query)
+    metrics["median_l2"] = summary["median_l2"]
+    metrics["over_1m"] = summary["over_1m"]
+    metrics["classes"] = counts["all"]
+    metrics["moved"] = {**l2_summary(per_query, True), "classes": counts["moved"]}
+    metrics["unmoved"] = {**l2_summary(per_query, False), "classes": counts["unmoved"]}
+    return metrics
 
 
 def format_tables(tables: dict[str, list[dict[str, Any]]]) -> str:
     """The tables as Markdown."""
 
     def cell(v: Any) -> str:
+        if isinstance(v, dict):  # failure classes: the non-zero ones
+            return ", ".join(f"{k} {n}" for k, n in v.items() if n) or "-"
         return "-" if v is None else f"{v:.2f}" if isinstance(v, float) else str(v)
 
     lines = []
@@ -137,15 +190,16 @@ def format_tables(tables: dict[str, list[dict[str, Any]]]) -> str:
         lines += [
             f"## {name}",
             "",
-            "| variant | Succ % | Succ* % | L2 m | Angle rad | QwP % |",
-            "|---|---|---|---|---|---|",
+            "| variant | Succ % | Succ* % | L2 m | Angle rad | QwP % | median L2 m | > 1 m "
+            "| queries by class |",
+            "|---|---|---|---|---|---|---|---|---|",
         ]
         for r in rows:
             if "skipped" in r:
-                lines.append(f"| {r['variant']} | skipped: {r['skipped']} | | | | |")
+                lines.append(f"| {r['variant']} | skipped: {r['skipped']} | | | | | | | |")
             else:
                 lines.append(
-                    "| " + " | ".join([r["variant"], *(cell(r[c]) for c in COLUMNS)]) + " |"
+                    "| " + " | ".join([r["variant"], *(cell(r.get(c)) for c in COLUMNS)]) + " |"
                 )
         lines.append("")
     return "\n".join(lines)

@@ -5,7 +5,8 @@ For one clip, :func:`run_clip` chains the stages of :mod:`egoloc.stages`::
     poses     = pose_clip(frames, renderings, clip_dir / "sfm", config.sfm, camera)  # ClipPoses
     scored    = score_clip(models.retrieval, frames, clip, queries, config.scoring, ...)
     responses = select_responses(scored, queries, config.peaks)     # the response frames
-    location  = localize(response, poses, config.localization, ...)  # one per query
+    decisions = decide(response, poses, depth, config.consensus, crop=...)  # clip-level
+    location  = localize(decision.response, poses, config.localization, ...)  # one per query
 
 and :func:`run_dataset` runs it over a dataset's clips (optionally one shard of them,
 :mod:`egoloc.stages.shards`); :func:`predictions_for` gathers a
@@ -31,6 +32,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from egoloc.data.ego4d.intrinsics import load_intrinsics
 from egoloc.data.ego4d.mapping import link_vq3d_to_vq2d, load_mapping
 from egoloc.data.ego4d.predictions import Prediction
@@ -39,18 +42,22 @@ from egoloc.data.ego4d.renderings import load_renderings
 from egoloc.data.ego4d.vq2d import VQ2DFile, VQ2DQuery, load_vq2d
 from egoloc.data.ego4d.vq3d import VQ3DFile, load_vq3d
 from egoloc.data.frames import FrameSource
+from egoloc.data.images import scaled_box
 from egoloc.data.manifest import Manifest
 from egoloc.errors import EgolocError, InputError
 from egoloc.geometry.camera import Camera
 from egoloc.geometry.clip_poses import pose_clip
+from egoloc.geometry.consensus import ConsensusConfig
 from egoloc.geometry.registration import ReferenceRenderings
 from egoloc.geometry.sfm.config import SfMConfig
 from egoloc.geometry.sfm.record import ClipPoses
-from egoloc.retrieval.peaks import PeakConfig
+from egoloc.retrieval.peaks import ORACLES, PeakConfig
+from egoloc.retrieval.redetect import box_scorer
 from egoloc.retrieval.result import QueryResponse, select_responses
 from egoloc.retrieval.scoring import ScoringConfig, score_clip
 from egoloc.stages.camera import frames_camera
-from egoloc.stages.localize import localize
+from egoloc.stages.consensus import ClipDecision, decide
+from egoloc.stages.localize import localize, query_depth
 from egoloc.stages.models import Models
 from egoloc.stages.steps import Steps
 from egoloc.utils.io import write_json
@@ -59,7 +66,7 @@ from egoloc.vq3d import LocalizationConfig, QueryLocation
 log = logging.getLogger("egoloc.pipeline")
 
 RESULT_NAME = "result.json"
-STAGES = ("poses", "retrieval", "localization")
+STAGES = ("poses", "retrieval", "decision", "localization")
 """The timed steps of :func:`run_clip` (the keys of :attr:`ClipResult.timings`)."""
 
 
@@ -78,7 +85,14 @@ class PipelineConfig:
     sfm: SfMConfig = field(default_factory=SfMConfig)
     scoring: ScoringConfig = field(default_factory=ScoringConfig)
     peaks: PeakConfig = field(default_factory=default_peaks)
+    consensus: ConsensusConfig = field(default_factory=ConsensusConfig)
     localization: LocalizationConfig = field(default_factory=LocalizationConfig)
+
+    @property
+    def decides_by_clip(self) -> bool:
+        """Whether the clip-level decision replaces the peak selection (it is on, and the
+        selection is not an oracle of the true track)."""
+        return self.consensus.enabled and self.peaks.strategy not in ORACLES
 
 
 @dataclass(frozen=True)
@@ -152,6 +166,7 @@ class ClipResult:
         poses: the clip's poses (``None`` when the clip failed before the pose stage).
         failure: why the clip failed, in words, else ``None``.
         timings: seconds per stage.
+        decisions: per VQ2D query key, the clip-level decision (empty when it is off).
     """
 
     clip_uid: str
@@ -160,6 +175,7 @@ class ClipResult:
     poses: ClipPoses | None
     failure: str | None
     timings: dict[str, float]
+    decisions: dict[QueryKey, ClipDecision] = field(default_factory=dict)
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -174,6 +190,7 @@ class ClipResult:
                     "selected": [s._asdict() for s in self.responses[key].selected]
                     if key in self.responses
                     else [],
+                    "decision": self.decisions[key].summary() if key in self.decisions else None,
                     **loc.to_json(),
                 }
                 for key, loc in self.locations.items()
@@ -231,13 +248,10 @@ def run_clip(
     steps = Steps(STAGES, log, prefix=f"clip {clip_uid}: ")
     poses: ClipPoses | None = None
     responses: dict[QueryKey, QueryResponse] = {}
+    decisions: dict[QueryKey, ClipDecision] = {}
     try:
-        frames = clip_frames(dataset.frames, clip_uid)
-        scan = links[0][0].scan_uid
         with steps("poses"):
-            camera = _known_camera(dataset, scan, frames[0][1])
-            renderings = dataset.renderings.get(scan)
-            poses = pose_clip(frames, renderings, clip_dir / "sfm", config.sfm, camera)
+            poses = clip_poses(dataset, clip_uid, work_dir, config.sfm)
         with steps("retrieval"):
             scored = score_clip(
                 models.retrieval,
@@ -250,6 +264,13 @@ def run_clip(
             )
             selected = select_responses(scored, queries, config.peaks)
             responses = {q2.key: r for q2, r in zip(queries, selected, strict=True)}
+        if config.decides_by_clip:
+            with steps("decision"):
+                decisions = {
+                    q2.key: _decide(dataset, clip_uid, q2, responses[q2.key], poses, models, config)
+                    for q2 in queries
+                }
+                responses = {key: d.response for key, d in decisions.items()}
         failure = poses.failure if not poses.registered else None
     except EgolocError as e:
         log.error("clip %s failed: %s", clip_uid, e)
@@ -261,7 +282,7 @@ def run_clip(
             )
             for q2 in queries
         }
-    result = ClipResult(clip_uid, locations, responses, poses, failure, steps.timings)
+    result = ClipResult(clip_uid, locations, responses, poses, failure, steps.timings, decisions)
     write_json(clip_dir / RESULT_NAME, result.to_json())
     return result
 
@@ -286,6 +307,56 @@ def _localize(
         read_image=functools.partial(dataset.frames.read, clip_uid),
         depth_model=models.depth,
         truth=functools.partial(true_depth_context, dataset.manifest, clip_uid, query),
+    )
+
+
+def clip_poses(
+    dataset: Dataset, clip_uid: str, work_dir: str | Path, config: SfMConfig
+) -> ClipPoses:
+    """The pose stage of one clip of the dataset: its frames posed with the scan's intrinsics
+    (if given) and registered with the scan's renderings (if any), cached in
+    ``work_dir/clip_uid/sfm``.
+
+    Raises:
+        EgolocError: no frames, an unreadable first frame, a failed reconstruction.
+    """
+    frames = clip_frames(dataset.frames, clip_uid)
+    scan = next(q3.scan_uid for q3, _ in dataset.links if q3.key.clip_uid == clip_uid)
+    camera = _known_camera(dataset, scan, frames[0][1])
+    renderings = dataset.renderings.get(scan)
+    return pose_clip(frames, renderings, Path(work_dir) / clip_uid / "sfm", config, camera)
+
+
+def _decide(
+    dataset: Dataset,
+    clip_uid: str,
+    query: VQ2DQuery,
+    response: QueryResponse,
+    poses: ClipPoses,
+    models: Models,
+    config: PipelineConfig,
+) -> ClipDecision:
+    """The clip-level decision of one query of the dataset: its candidates lifted with the
+    localisation's depth source, its visual crop (a frame of the clip) to recognise them."""
+    read = functools.partial(dataset.frames.read, clip_uid)
+    truth = functools.partial(true_depth_context, dataset.manifest, clip_uid, query)
+    depth, reader = query_depth(config.localization, poses, read, models.depth, truth)
+    vc = query.visual_crop
+    scorer = None
+    if config.consensus.redetect:
+        image = read(vc.frame_number)
+        h, w = image.shape[:2]
+        crop = models.retrieval.prepare_crop(image, scaled_box(vc, w, h))
+        scale = np.array([w / vc.original_width, h / vc.original_height] * 2)
+        scorer = box_scorer(models.retrieval, crop, read, scale)
+    return decide(
+        response,
+        poses,
+        depth,
+        config.consensus,
+        crop=(vc.frame_number, vc.xyxy),
+        read_image=reader,
+        score_boxes=scorer,
     )
 
 

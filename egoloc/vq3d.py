@@ -25,12 +25,12 @@ from typing import Any, Literal
 
 import numpy as np
 
-from egoloc.errors import InputError
 from egoloc.geometry.aggregate import AGGREGATIONS, Aggregation, aggregate
 from egoloc.geometry.depth import DepthSource
 from egoloc.geometry.localize import backproject, box_center, to_camera_frame, triangulate
 from egoloc.geometry.sfm.record import ClipPoses
 from egoloc.retrieval.result import QueryResponse
+from egoloc.utils.checks import require_one_of
 
 log = logging.getLogger("egoloc.vq3d")
 
@@ -68,17 +68,8 @@ class LocalizationConfig:
     max_reprojection_px: float = 20.0
 
     def __post_init__(self) -> None:
-        if self.method not in METHODS:
-            raise InputError(
-                "localization config", "method", f"one of {', '.join(METHODS)}", self.method
-            )
-        if self.aggregation not in AGGREGATIONS:
-            raise InputError(
-                "localization config",
-                "aggregation",
-                f"one of {', '.join(AGGREGATIONS)}",
-                self.aggregation,
-            )
+        require_one_of("localization config", "method", METHODS, self.method)
+        require_one_of("localization config", "aggregation", AGGREGATIONS, self.aggregation)
 
 
 @dataclass(frozen=True)

@@ -11,11 +11,22 @@ def _rows(table: str) -> dict[str, PipelineConfig]:
 
 
 def test_the_tables_have_the_papers_rows():
-    assert set(TABLES) == {"strategy", "aggregation", "depth", "window"}
+    assert set(TABLES) == {"strategy", "aggregation", "depth", "window", "decision"}
     strategies = [c.peaks.strategy for c in _rows("strategy").values()]
     assert strategies == ["last_peak", "top_peak", "all_peaks", "gt_track", "gt_track_boxes"]
     ratios = [c.peaks.window_ratio for c in _rows("window").values()]
     assert ratios == [0.5, 0.7, 0.8, 0.9] and len(set(ratios)) == 4
+    # the per-frame rows measure the per-frame selection: the clip-level decision is off
+    for table in ("strategy", "aggregation", "window"):
+        assert not any(c.decides_by_clip for c in _rows(table).values()), table
+
+
+def test_the_decision_table_adds_one_part_at_a_time():
+    rows = list(_rows("decision").values())
+    assert [c.decides_by_clip for c in rows] == [False, True, True, True]
+    assert [c.consensus.crop_radius > 0 for c in rows[1:]] == [False, False, True]
+    assert [c.consensus.recency for c in rows[1:3]] == [1.0, PipelineConfig().consensus.recency]
+    assert rows[3] == PipelineConfig()
 
 
 def test_fusing_rows_select_several_views_and_change_only_their_setting():
@@ -39,15 +50,17 @@ def test_format_tables_by_hand():
     rows = {
         "depth": [
             {"variant": "SfM points", "succ": 50.0, "succ_star": 100.0, "l2": 0.123,
-             "angle": None, "qwp": 75.0},
+             "angle": None, "qwp": 75.0, "median_l2": 0.1, "over_1m": 1,
+             "classes": {"ok": 3, "wrong_object": 1, "off": 0}},
             {"variant": "network", "skipped": "no depth weights given"},
         ]
     }  # fmt: skip
     assert format_tables(rows).splitlines() == [
         "## depth",
         "",
-        "| variant | Succ % | Succ* % | L2 m | Angle rad | QwP % |",
-        "|---|---|---|---|---|---|",
-        "| SfM points | 50.00 | 100.00 | 0.12 | - | 75.00 |",
-        "| network | skipped: no depth weights given | | | | |",
+        "| variant | Succ % | Succ* % | L2 m | Angle rad | QwP % | median L2 m | > 1 m "
+        "| queries by class |",
+        "|---|---|---|---|---|---|---|---|---|",
+        "| SfM points | 50.00 | 100.00 | 0.12 | - | 75.00 | 0.10 | 1 | ok 3, wrong_object 1 |",
+        "| network | skipped: no depth weights given | | | | | | | |",
     ]

@@ -513,7 +513,10 @@ def synthetic_case(tmp_path_factory):
     video = write_video(frames, root / "walk.mp4", fps=5)
     x1, y1, x2, y2 = np.round(query.visual_crop.xyxy).astype(int)
     photo = _write(root / "photo.png", frames[query.visual_crop.frame_number][y1:y2, x1:x2])
-    centre = truth.object(query_object(manifest, query.key)).centre
+    # where the object is at the end of its response track (objects may be carried)
+    centre = truth.object_centre(
+        query_object(manifest, query.key), query.response_track[-1].frame_number
+    )
     vector = to_camera_frame(centre, truth.T_world_cam[query.query_frame])
     return {
         "video": video, "photo": photo, "query": query, "truth": truth, "vector": vector,
@@ -565,6 +568,7 @@ def test_every_stage_runs_on_a_synthetic_video(synthetic_case):
         "poses",
         "scale",
         "retrieval",
+        "decision",
         "localisation",
         "report",
     ]
@@ -607,17 +611,11 @@ def test_an_object_never_seen_is_not_found(synthetic_case):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=True,
-    reason="the shipped synthetic model is below issue 4's retrieval goals (top-1 0.50 on "
-    "held-out scenes, 0.30 on objects under 16 px): the RPN proposes this walk's object "
-    "(13 x 16 px) in 3 of its 19 track frames and the head scores it 0.19-0.43 there, so no "
-    "frame scores a sighting (best 0.42); strict, so a model that passes turns this into a "
-    "failure to remove the mark",
-)
 def test_the_shipped_model_finds_the_object_of_a_synthetic_video(synthetic_case, capsys):
     """With the shipped synthetic model the answer is compared with the truth up to the
-    reconstruction's scale: within 10 degrees, and within 30 % of the distance once scaled."""
+    reconstruction's scale: within 10 degrees, and within 30 % of the distance once scaled.
+    (The model alone scores this walk's 13 x 16 px object 0.19-0.43, below a sighting; the
+    clip-level decision finds it where its candidates agree in 3D.)"""
     from egoloc.data.synthetic.truth import centre_errors
     from egoloc.geometry.sfm.record import ClipPoses
     from egoloc.report.ply import MARKER_COLORS, read_ply
@@ -639,7 +637,9 @@ def test_the_shipped_model_finds_the_object_of_a_synthetic_video(synthetic_case,
     assert 0.0 < answer.confidence <= 1.0 and answer.frames_used
     # honest about the model
     assert answer.model.synthetic_only
-    html = (out / "index.html").read_text()
+    import html as html_text
+
+    html = html_text.unescape((out / "index.html").read_text())  # the page escapes quotes
     assert "trained only on egoloc's synthetic world" in html and answer.direction in html
     # the PLY marks the object where the answer puts it
     cloud, rgb = read_ply(out / "scene.ply")

@@ -88,14 +88,20 @@ def test_topdown_figure_draws_the_object_where_the_frame_projects_it(tmp_path):
         response_points=target + np.array([[0.1, 0, 0], [-0.1, 0, 0]]),
         truth=target + 0.2,
         points=np.random.default_rng(0).uniform(-1, 5, (200, 3)),
+        clusters=np.stack([target, target + [2.0, 0, 0]]),
+        cluster_support=np.array([3.0, 1.0]),
         units="metres",
     )
     ax = fig.axes[0]
     labels = {h.get_label(): h for h in ax.get_lines() + ax.collections}
     assert {"object", "truth", "query camera", "response views", "start"} <= labels.keys()
-    assert {"camera path", "scene points"} <= labels.keys()
+    assert {"camera path", "scene points", "candidate clusters"} <= labels.keys()
     frame = MapFrame.of_camera(T[-1], estimate_up(T))
     np.testing.assert_allclose(np.ravel(labels["object"].get_xydata()), frame.project(target))
+    clusters = labels["candidate clusters"]
+    np.testing.assert_allclose(clusters.get_offsets()[0], frame.project(target))
+    sizes = clusters.get_sizes()
+    assert sizes[0] > sizes[1]  # the better supported cluster is drawn larger
     assert "(m)" in ax.get_xlabel()
     out = save_figure(fig, tmp_path / "map.png")
     assert out.stat().st_size > 5000

@@ -16,9 +16,10 @@ boundary (its scores are the sigmoid of a logit trained with binary cross-entrop
 
 
 def default_pipeline() -> PipelineConfig:
-    """The pipeline settings of ``locate``: peak windows of sightings scoring at least
-    :data:`FOUND_SCORE`, and triangulation (see :class:`LocateConfig`); SfM, scoring and
-    aggregation as the VQ3D pipeline's."""
+    """The pipeline settings of ``locate``: the VQ3D pipeline's clip-level decision (the place
+    where the photo's candidates agree in 3D; with it off, peak windows of sightings scoring
+    at least :data:`FOUND_SCORE`), and triangulation (see :class:`LocateConfig`); SfM, scoring
+    and aggregation as the VQ3D pipeline's."""
     return PipelineConfig(
         peaks=PeakConfig(strategy="peak_window", score_threshold=FOUND_SCORE),
         localization=LocalizationConfig(method="triangulate"),
@@ -46,10 +47,11 @@ class LocateConfig:
         scale_frames: posed frames the metric scale is measured on.
         device: where the networks run.
         decoder: ``"auto"``, ``"pyav"`` or ``"opencv"``.
-        pipeline: the VQ3D pipeline's settings (SfM, scoring, peaks, localisation). The
-            default (:func:`default_pipeline`) keeps the peaks scoring at least
-            :data:`FOUND_SCORE` (none: the object was not found), grows each into its window of
-            frames and triangulates the box centres of those views, which needs no depth.
+        pipeline: the VQ3D pipeline's settings (SfM, scoring, peaks, the clip-level
+            decision, localisation). The default (:func:`default_pipeline`) takes the last run
+            of frames that see the place where the candidates agree in 3D (none: the object
+            was not found) and triangulates the box centres of those views, which needs no
+            depth.
         fallback: when the localisation method gives no point (too little parallax for
             triangulation, no SfM point in the box for back-projection), try the other one.
         report: write the HTML report, the map and the PLY.

@@ -8,7 +8,8 @@ and with an answer instead of a prediction::
     scale     = metric_scale(clip, poses, qf, models.depth, n)  # metres per unit, or None
     scored    = score_clip(models.retrieval, clip.frames, ..., crops={key: photo})
     (picked,) = select_responses(scored, [query], conf.peaks)  # the response frames
-    where     = localize(picked, poses, conf.localization, clip.read, models.depth)
+    decision  = decide(picked, poses, depth, conf.consensus, units_per_metre=...)  # clip-level
+    where     = localize(decision.response, poses, conf.localization, clip.read, models.depth)
 
 (``conf`` is ``config.pipeline``, ``retrieval`` the model of :func:`load_model`; localisation
 falls back to the other method when the first gives no point), then
@@ -69,8 +70,9 @@ from egoloc.locate.inputs import (
 from egoloc.report.locate import write_report
 from egoloc.retrieval.result import QueryResponse, select_responses
 from egoloc.retrieval.scoring import score_clip
+from egoloc.stages.consensus import decide, scene_units_per_metre
 from egoloc.stages.depth import make_depth_source
-from egoloc.stages.localize import localize
+from egoloc.stages.localize import localize, query_depth
 from egoloc.stages.models import Models, load_depth_network, load_models
 from egoloc.stages.steps import Steps
 from egoloc.utils.io import write_json
@@ -97,7 +99,7 @@ def load_model(config: LocateConfig) -> tuple[RetrievalModel, ModelInfo]:
         ) from None
 
 
-STEPS = ("decode", "models", "poses", "scale", "retrieval", "localisation", "report")
+STEPS = ("decode", "models", "poses", "scale", "retrieval", "decision", "localisation", "report")
 
 
 def _poses(clip: DecodedVideo, out_dir: Path, config: LocateConfig) -> ClipPoses:
@@ -221,6 +223,26 @@ def _retrieve(
     return response
 
 
+def _decide(
+    response: QueryResponse,
+    poses: ClipPoses,
+    clip: DecodedVideo,
+    models: Models,
+    scale: float | None,
+    config: LocateConfig,
+) -> QueryResponse:
+    """The clip-level decision on the photo's candidates (the photo is no frame of the clip,
+    so no crop place helps); distances in metres need the metric scale, else the scene's own
+    (:func:`egoloc.stages.consensus.scene_units_per_metre`)."""
+    conf = config.pipeline
+    depth, reader = query_depth(conf.localization, poses, clip.read, models.depth)
+    units = 1.0 / scale if scale else scene_units_per_metre(poses)
+    decision = decide(
+        response, poses, depth, conf.consensus, read_image=reader, units_per_metre=units
+    )
+    return decision.response
+
+
 def _localize(
     response: QueryResponse,
     poses: ClipPoses,
@@ -309,6 +331,9 @@ def locate(
         notes.append(no_scale)
     with steps("retrieval"):
         response = _retrieve(models, clip, photo, qf, out_dir, config)
+    if config.pipeline.decides_by_clip:
+        with steps("decision"):
+            response = _decide(response, poses, clip, models, scale, config)
     with steps("localisation"):
         location = None
         if response.selected:

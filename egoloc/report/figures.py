@@ -97,6 +97,8 @@ def topdown_figure(
     response_points: ArrayLike | None = None,
     truth: ArrayLike | None = None,
     points: ArrayLike | None = None,
+    clusters: ArrayLike | None = None,
+    cluster_support: ArrayLike | None = None,
     up: ArrayLike | None = None,
     units: str = "reconstruction",
     title: str = "Top-down map",
@@ -104,7 +106,8 @@ def topdown_figure(
     """The camera path seen from above, with the query camera and the object.
 
     Artists carry labels: ``"scene points"``, ``"camera path"``, ``"start"``,
-    ``"query camera"``, ``"response views"``, ``"object"``, ``"truth"``.
+    ``"query camera"``, ``"candidate clusters"``, ``"response views"``, ``"object"``,
+    ``"truth"``.
 
     Args:
         T_world_cam: poses of the posed frames in time order, shape ``(F, 4, 4)``.
@@ -113,6 +116,8 @@ def topdown_figure(
         response_points: ``(N, 3)`` the per-view points that were fused into ``target``.
         truth: ``(3,)`` the true position, when known (synthetic world, annotations).
         points: ``(P, 3)`` sparse scene points, drawn faintly.
+        clusters: ``(H, 3)`` the clip-level decision's candidate clusters (hypotheses),
+            circles sized by ``cluster_support (H,)``.
         up: ``(3,)`` the world's up direction (default: :func:`estimate_up`).
         units: ``"metres"`` or ``"reconstruction"`` (axis labels, distance).
         title: the figure title.
@@ -141,6 +146,15 @@ def topdown_figure(
     ax.plot(*path[0], "o", color="tab:purple", ms=6, label="start")
     parts = [path, np.zeros((1, 2))]
     ax.plot(0, 0, "^", color="tab:green", ms=11, label="query camera")
+    if clusters is not None and len(np.asarray(clusters)):
+        cp = frame.project(as_array(clusters, (3,), "clusters").reshape(-1, 3))
+        support = np.ones(len(cp)) if cluster_support is None else np.asarray(cluster_support)
+        size = 40 + 260 * support / max(float(support.max()), 1e-12)
+        ax.scatter(
+            cp[:, 0], cp[:, 1], s=size, facecolor="none", edgecolor="tab:blue", lw=1.2,
+            label="candidate clusters",
+        )  # fmt: skip
+        parts.append(cp)
     if response_points is not None and len(np.asarray(response_points)):
         rp = frame.project(as_array(response_points, (3,), "response_points").reshape(-1, 3))
         ax.plot(*rp.T, "x", color="tab:orange", ms=6, label="response views")

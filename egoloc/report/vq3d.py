@@ -128,6 +128,7 @@ def _query_figures(fig_dir, key, response, location, result, gt, config, dataset
     images = [f"report/{name}_signal.png"]
     save_figure(score_figure(response, config.peaks, track), fig_dir / f"{name}_signal.png")
     poses = result.poses
+    decision = result.decisions.get(key)
     if poses is not None and poses.posed.any():
         fig = topdown_figure(
             poses.T_world_cam[poses.posed],
@@ -136,6 +137,10 @@ def _query_figures(fig_dir, key, response, location, result, gt, config, dataset
             response_points=location.points if len(location.points) else None,
             truth=gt if location.units == "metres" else None,
             points=poses.points3d,
+            clusters=np.array([h.centre for h in decision.hypotheses]) if decision else None,
+            cluster_support=np.array([h.support for h in decision.hypotheses])
+            if decision
+            else None,
             up=np.array([0.0, 0.0, 1.0]) if poses.registered else None,
             units=location.units,
             title=f"query {key.annotation_index}/{key.qset_id}",

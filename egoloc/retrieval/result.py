@@ -83,6 +83,10 @@ class QueryResponse:
         selected: the response frames, ascending.
         strategy: the selection strategy that chose ``selected`` (``None``: not selected yet).
         note: why the signal is empty or shorter than the search window, else ``None``.
+        candidate_boxes: ``(F, N, 4)`` float32 the N best-ranked boxes of each frame, best
+            first (column 0 is :attr:`boxes`); NaN rows where a frame had fewer proposals.
+            ``None``: only the top-1 was kept (the clip-level decision then uses it alone).
+        candidate_scores: ``(F, N)`` float32 their similarities (0 where no box).
     """
 
     clip_uid: str
@@ -95,6 +99,8 @@ class QueryResponse:
     selected: list[SelectedFrame] = field(default_factory=list)
     strategy: str | None = None
     note: str | None = None
+    candidate_boxes: np.ndarray | None = None
+    candidate_scores: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         frames = np.asarray(self.frames, dtype=np.int64).reshape(-1)
@@ -121,6 +127,31 @@ class QueryResponse:
             raise InputError(where, "scores", "finite scores in [0, 1]")
         if np.any(np.isnan(boxes).any(1) != np.isnan(boxes).all(1)):
             raise InputError(where, "boxes", "rows of four numbers or all NaN (no proposal)")
+        if (self.candidate_boxes is None) != (self.candidate_scores is None):
+            raise InputError(where, "candidates", "both candidate boxes and scores, or neither")
+        if self.candidate_boxes is not None and self.candidate_scores is not None:
+            cand_scores = np.asarray(self.candidate_scores, dtype=np.float32)
+            n = cand_scores.shape[1] if cand_scores.ndim == 2 else -1
+            cand_boxes = np.asarray(self.candidate_boxes, dtype=np.float32)
+            if cand_scores.shape != (frames.shape[0], n) or cand_boxes.shape != (
+                *cand_scores.shape,
+                4,
+            ):
+                raise InputError(
+                    where,
+                    "candidates",
+                    f"(F, N) scores and (F, N, 4) boxes with F = {frames.shape[0]}",
+                    f"{cand_scores.shape} and {cand_boxes.shape}",
+                )
+            object.__setattr__(self, "candidate_boxes", cand_boxes)
+            object.__setattr__(self, "candidate_scores", cand_scores)
+
+    def candidates(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(boxes (F, N, 4), scores (F, N))``: the kept candidates of every searched frame,
+        or the top-1 alone (N = 1) when no more were kept."""
+        if self.candidate_boxes is None or self.candidate_scores is None:
+            return self.boxes[:, None, :], self.scores[:, None]
+        return self.candidate_boxes, self.candidate_scores
 
     @property
     def query_id(self) -> str:

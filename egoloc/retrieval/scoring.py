@@ -5,7 +5,8 @@ detector; its proposals are embedded once by the Siamese head and scored against
 visual crop of every query (similarity = sigmoid of the head's logit, in ``[0, 1]``). Per query
 and frame the best-ranked proposal (by similarity, weighted with the RPN objectness as the
 model's :class:`egoloc.models.module.ScoreConfig` says) gives the frame's box, and its
-similarity the frame's score. A query searches only its own window
+similarity the frame's score; the ``ScoringConfig.candidates`` best-ranked proposals are kept
+too, with their similarities, for the clip-level decision. A query searches only its own window
 ``[0, query_frame)``: frames at or after its query frame are not searched for it.
 
 Inputs that cannot be searched give a query an empty signal with a ``note`` and a counted
@@ -19,7 +20,8 @@ Cache: ``<cache_dir>/<clip_uid>/vq2d_scores.npz`` holds the per-frame scores and
 query and how many of the clip's frames are done. It is written atomically every
 ``ScoringConfig.save_every`` frames and at the end, and keyed by
 :func:`egoloc.utils.io.settings_hash` of the model identity, the crop settings, the query list
-(key, query frame, visual crop) and the frames searched; a killed run continues from the frames
+(key, query frame, visual crop), the frames searched and the number of candidates kept; a
+killed run continues from the frames
 already scored, and a cache made by other settings is recomputed from scratch.
 """
 
@@ -52,27 +54,31 @@ if TYPE_CHECKING:  # importing it would pull in Lightning
 log = logging.getLogger("egoloc.retrieval")
 
 CACHE_NAME = "vq2d_scores.npz"
-CACHE_VERSION = 1
+CACHE_VERSION = 2
 
 
 @dataclass(frozen=True)
 class ScoringConfig:
-    """How a clip is scored (none of these change the scores, so none is in the cache key).
+    """How a clip is scored (only ``candidates`` changes what is kept, so only it is in the
+    cache key).
 
     Args:
+        candidates: the best-ranked proposals kept per query and frame (their boxes and
+            similarities), for the clip-level decision; the first is the frame's box.
         batch_size: frames per detector forward.
         num_workers: frame-reading worker processes (0: read in the main process).
         save_every: frames between two partial cache saves.
         progress: show a progress bar.
     """
 
+    candidates: int = 10
     batch_size: int = 8
     num_workers: int = 0
     save_every: int = 200
     progress: bool = True
 
     def __post_init__(self) -> None:
-        for name in ("batch_size", "save_every"):
+        for name in ("candidates", "batch_size", "save_every"):
             if getattr(self, name) < 1:
                 raise InputError("scoring config", name, "an integer >= 1", getattr(self, name))
         if self.num_workers < 0:
@@ -170,6 +176,7 @@ def _cache_key(
     queries: Sequence[VQ2DQuery],
     frames: np.ndarray,
     crops: Mapping[QueryKey, np.ndarray],
+    candidates: int,
 ) -> str:
     def photo_id(key: QueryKey) -> str | None:
         photo = crops.get(key)
@@ -187,10 +194,10 @@ def _cache_key(
         )
         for q in queries
     ]
-    return settings_hash(CACHE_VERSION, model_id, described, frames)
+    return settings_hash(CACHE_VERSION, model_id, described, frames, candidates)
 
 
-def _load_cache(path: Path, key: str, shape: tuple[int, int]) -> dict[str, Any] | None:
+def _load_cache(path: Path, key: str, shape: tuple[int, ...]) -> dict[str, Any] | None:
     """The cached arrays when ``path`` was made with ``key``; ``None`` otherwise (logged)."""
     if not path.is_file():
         return None
@@ -261,7 +268,7 @@ def score_clip(
     qf = np.array([q.query_frame for q in queries], dtype=np.int64)
     last = int(qf[active].max()) if active.size else 0
     frames = np.array([f for f in source.frame_numbers(clip_uid) if f < last], dtype=np.int64)
-    shape = (len(queries), frames.size)
+    shape = (len(queries), frames.size, config.candidates)
     scores = np.full(shape, np.nan, dtype=np.float32)
     boxes = np.full((*shape, 4), np.nan, dtype=np.float32)
     skipped = np.zeros(frames.size, dtype=bool)
@@ -270,7 +277,9 @@ def score_clip(
     key = ""
     if cache_dir is not None and frames.size:
         cache = Path(cache_dir) / clip_uid / CACHE_NAME
-        key = _cache_key(model_id or model_identity(model), queries, frames, photos)
+        key = _cache_key(
+            model_id or model_identity(model), queries, frames, photos, config.candidates
+        )
         cached = _load_cache(cache, key, shape)
         if cached is not None:
             done = int(cached["done"])
@@ -336,14 +345,15 @@ def _score_batch(
     boxes: np.ndarray,
 ) -> None:
     """Detect once per frame, embed every proposal once, score all active queries at once;
-    per query and frame keep the best-ranked proposal's box and similarity.
+    per query and frame keep the ``C`` best-ranked proposals' boxes and similarities.
 
     Args:
         q_emb: ``(A, D)`` embedded visual crops of the active queries.
         active: ``(A,)`` their rows in ``scores``; ``active_qf: (A,)`` their query frames.
         batch: ``(frame, (3, H, W) image)`` pairs; ``columns``: their columns in ``scores``.
-        scores: ``(Q, N)`` frame scores, filled in place for the queries searching each frame.
-        boxes: ``(Q, N, 4)`` the best-ranked boxes, filled likewise.
+        scores: ``(Q, N, C)`` similarities of each frame's best-ranked proposals (best first; 0
+            where the frame has fewer), filled in place for the queries searching each frame.
+        boxes: ``(Q, N, C, 4)`` their boxes, filled likewise (NaN where none).
     """
     device = q_emb.device
     out = model.detector([im.to(q_emb, non_blocking=True) for _, im in batch])
@@ -361,9 +371,13 @@ def _score_batch(
             scores[rows, col] = 0.0
             continue
         similarity = similarity[torch.as_tensor(searching, device=device)]
-        idx = model.score_config.rank(similarity, objectness).argmax(1)
-        scores[rows, col] = similarity.gather(1, idx[:, None])[:, 0].cpu().numpy()
-        boxes[rows, col] = frame_boxes[idx].float().cpu().numpy()
+        rank = model.score_config.rank(similarity, objectness)
+        # a stable sort: on ties the first proposal leads, as argmax would pick it
+        idx = rank.sort(dim=1, descending=True, stable=True).indices[:, : scores.shape[2]]
+        n = idx.shape[1]
+        scores[rows, col] = 0.0
+        scores[rows, col, :n] = similarity.gather(1, idx).cpu().numpy()
+        boxes[rows, col, :n] = frame_boxes[idx].float().cpu().numpy()
 
 
 def _empty(p: _Query) -> QueryResponse:
@@ -383,8 +397,9 @@ def _empty(p: _Query) -> QueryResponse:
 def _response(
     p: _Query, frames: np.ndarray, scores: np.ndarray, boxes: np.ndarray, skipped: np.ndarray
 ) -> QueryResponse:
-    """The response of a searched query from its row of the clip's ``(N,)`` scores and
-    ``(N, 4)`` boxes (frame-file pixels, returned in original pixels); notes any gap."""
+    """The response of a searched query from its row of the clip's ``(N, C)`` candidate
+    scores and ``(N, C, 4)`` boxes (frame-file pixels, returned in original pixels; the first
+    candidate is the frame's box); notes any gap."""
     k, qf = p.query.key, p.query.query_frame
     window = frames < qf
     keep = window & ~skipped
@@ -403,7 +418,9 @@ def _response(
         k.qset_id,
         qf,
         frames[keep],
-        scores[keep],
-        boxes[keep] / p.scale,
+        scores[keep, 0],
+        boxes[keep, 0] / p.scale,
         note="; ".join(notes) or None,
+        candidate_boxes=boxes[keep] / p.scale,
+        candidate_scores=scores[keep],
     )

@@ -47,10 +47,21 @@ def localize(
     depth: DepthSource | None = None
     reader = None
     if config.method == "backproject":
-        ctx: dict[str, Any] = {"clip_poses": poses, "model": depth_model, **config.depth_settings}
-        if "true" in config.depth and truth is not None:
-            ctx.update(truth())
-        depth = make_depth_source(config.depth, **ctx)
-        if "network" in config.depth:
-            reader = read_image
+        depth, reader = query_depth(config, poses, read_image, depth_model, truth)
     return localize_query(response, poses, depth, config, reader)
+
+
+def query_depth(
+    config: LocalizationConfig,
+    poses: ClipPoses,
+    read_image: Callable[[int], np.ndarray],
+    depth_model: Any = None,
+    truth: Callable[[], Mapping[str, Any]] | None = None,
+) -> tuple[DepthSource, Callable[[int], np.ndarray] | None]:
+    """The object-depth source the settings name (``config.depth``), and the image reader it
+    needs (``None`` when it needs no image). Arguments as for :func:`localize`."""
+    ctx: dict[str, Any] = {"clip_poses": poses, "model": depth_model, **config.depth_settings}
+    if "true" in config.depth and truth is not None:
+        ctx.update(truth())
+    depth = make_depth_source(config.depth, **ctx)
+    return depth, read_image if "network" in config.depth else None

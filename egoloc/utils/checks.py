@@ -100,3 +100,9 @@ def build_from_fields(
         return build(*(data[key] for key in fields))
     except (ValueError, TypeError) as e:
         raise InputError(source, None, expected, str(e)) from None
+
+
+def require_one_of(where: str, name: str, choices: tuple[str, ...], value: object) -> None:
+    """:class:`InputError` (``where``, ``name``: "one of a, b, c") unless ``value`` is a choice."""
+    if value not in choices:
+        raise InputError(where, name, f"one of {', '.join(choices)}", value)

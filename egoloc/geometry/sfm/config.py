@@ -14,6 +14,7 @@ from typing import Any
 
 from egoloc.errors import EgolocError, InputError
 from egoloc.geometry.camera import MODELS
+from egoloc.utils.checks import require_one_of
 from egoloc.utils.io import settings_hash
 
 _STEP_SETTINGS: dict[str, tuple[str, ...]] = {
@@ -109,10 +110,7 @@ class SfMConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        if self.camera_model not in MODELS:
-            raise InputError(
-                "SfMConfig", "camera_model", f"one of {', '.join(MODELS)}", self.camera_model
-            )
+        require_one_of("SfMConfig", "camera_model", tuple(MODELS), self.camera_model)
         if self.mapper not in ("incremental", "global"):
             raise InputError("SfMConfig", "mapper", '"incremental" or "global"', self.mapper)
         if self.map_every < 1:

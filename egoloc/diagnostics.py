@@ -1,0 +1,123 @@
+"""Why a query's answer failed, against the synthetic world's truth.
+
+Each VQ3D query of a run falls in one class:
+
+* ``ok``: the answer is within the success radius of the official metric;
+* ``wrong_object``: the answer is nearer another object (or another place the queried object
+  rested at during the clip) than the queried object's place at its response track;
+* ``off``: nearest the right place, but farther than the success radius;
+* ``no_depth``: no answer, because no selected view had an object depth;
+* ``no_pose``: no answer, because the clip or the views had no pose (or the clip failed);
+* ``not_found``: no answer for another reason (nothing selected, no supported hypothesis).
+
+Queries are also split into ``moved`` (their object was carried during the clip) and
+``unmoved`` by the truth's ``moved`` flag, so a run's figures can be read for both.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from egoloc.data.ego4d.records import QueryKey
+from egoloc.data.synthetic.truth import load_clip_truth, query_moved
+from egoloc.evaluation import EvalResult, evaluate, success_threshold
+from egoloc.pipeline import ClipResult, Dataset, predictions_for
+
+CLASSES = ("ok", "wrong_object", "off", "no_depth", "no_pose", "not_found")
+
+
+def _no_answer_class(reason: str | None) -> str:
+    text = (reason or "").lower()
+    if "depth" in text:
+        return "no_depth"
+    if "pose" in text or "reconstruct" in text or "register" in text or "camera" in text:
+        return "no_pose"
+    return "not_found"
+
+
+def classify(
+    dataset: Dataset, results: Sequence[ClipResult]
+) -> tuple[EvalResult, dict[QueryKey, dict[str, Any]]]:
+    """Score a run and put each annotated VQ3D query in a class.
+
+    Args:
+        dataset: a synthetic dataset (its manifest has ``ground_truth``).
+        results: the run's clip results.
+
+    Returns:
+        ``(metrics, per_query)``: the official evaluation, and per VQ3D key its ``class``,
+        ``moved`` flag, ``l2`` and ``success``.
+    """
+    manifest = dataset.manifest
+    if manifest is None or manifest.ground_truth is None:
+        raise ValueError("classify needs a synthetic dataset with ground truth")
+    evaluation = evaluate(dataset.vq3d, predictions_for(dataset, results))
+    locations = {k: loc for r in results for k, loc in r.locations.items()}
+    rows = {row.key: row for row in evaluation.rows}
+    gt = {q.key: q for q in dataset.vq3d.queries}
+    truths: dict[str, Any] = {}
+    out: dict[QueryKey, dict[str, Any]] = {}
+    for q3, q2 in dataset.links:
+        row = rows.get(q3.key)
+        if row is None:
+            continue
+        moved = query_moved(manifest, q2.key)
+        loc = locations.get(q2.key)
+        if loc is None or loc.world is None or row.l2 is None:
+            cls = _no_answer_class(None if loc is None else loc.reason)
+        else:
+            clip = q2.key.clip_uid
+            truth = truths.setdefault(clip, load_clip_truth(manifest, clip))
+            target = gt[q3.key]
+            assert target.box1 is not None
+            answer_place = target.box1.center_scan
+            places = [
+                p.centre
+                for o in truth.objects
+                for p in o.placements
+                if not np.allclose(p.centre, answer_place, atol=1e-6)
+            ]
+            nearest_other = min(
+                (float(np.linalg.norm(loc.world - c)) for c in places), default=np.inf
+            )
+            if nearest_other < row.l2:
+                cls = "wrong_object"
+            elif row.l2 > success_threshold(target) or not row.success:
+                cls = "off"
+            else:
+                cls = "ok"
+        out[q3.key] = {"class": cls, "moved": moved, "l2": row.l2, "success": row.success}
+    return evaluation, out
+
+
+def class_counts(per_query: dict[QueryKey, dict[str, Any]]) -> dict[str, dict[str, int]]:
+    """Per group (``all``, ``moved``, ``unmoved``), the number of queries in each class."""
+    groups = {
+        "all": list(per_query.values()),
+        "moved": [v for v in per_query.values() if v["moved"]],
+        "unmoved": [v for v in per_query.values() if not v["moved"]],
+    }
+    out = {}
+    for name, values in groups.items():
+        counts = Counter(v["class"] for v in values)
+        out[name] = {c: counts.get(c, 0) for c in CLASSES}
+    return out
+
+
+def l2_summary(per_query: dict[QueryKey, dict[str, Any]], moved: bool | None = None) -> dict:
+    """A group's figures (``moved`` True or False; ``None``: all queries): how many, Succ (%),
+    mean and median L2 (m) and how many answers are over 1 m away."""
+    group = [v for v in per_query.values() if moved is None or v["moved"] == moved]
+    l2 = [v["l2"] for v in group if v["l2"] is not None]
+    return {
+        "queries": len(group),
+        "answered": len(l2),
+        "succ": 100.0 * sum(v["success"] for v in group) / len(group) if group else None,
+        "mean_l2": float(np.mean(l2)) if l2 else None,
+        "median_l2": float(np.median(l2)) if l2 else None,
+        "over_1m": int(sum(x > 1.0 for x in l2)),
+    }

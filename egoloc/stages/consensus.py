@@ -1,0 +1,380 @@
+"""The clip-level decision: which of a query's scored candidates is the object, and where.
+
+Instead of betting on one frame's best box, every posed frame before the query frame offers
+its top-N candidate boxes (:attr:`QueryResponse.candidate_boxes`); each is lifted to a 3D point
+(its box centre back-projected at the object depth of the box, the frame's pose), and
+:func:`egoloc.geometry.consensus.find_hypotheses` clusters them: the views of the queried
+object agree in 3D, wrong boxes scatter or gather on a look-alike.
+
+The winning hypothesis (:func:`egoloc.geometry.consensus.choose_hypothesis`: the most recently
+seen of the well-supported places) gives the response: the last run of frames before the query
+frame that see it, each with its best box there. Optionally the visual crop helps to recognise
+the object's cluster: the crop's own frame (after the query frame) is lifted like a candidate,
+and a supported hypothesis within ``crop_radius`` of it is preferred. It never gives the
+answer itself: the answer's point always comes from the sightings before the query frame, and
+an object moved after the query frame has no such sighting near the crop.
+
+The returned response has ``strategy="consensus"`` and its ``selected`` frames; localisation
+then back-projects and fuses those views as for any selection. A query whose candidates give
+no supported hypothesis (no posed frame, no depth, one-frame clusters only) gets no selected
+frame and a ``note`` that says why, never a guess.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from egoloc.geometry.consensus import (
+    ConsensusConfig,
+    Hypothesis,
+    choose_hypothesis,
+    eligible_hypothesis,
+    find_hypotheses,
+    last_run,
+)
+from egoloc.geometry.depth import DepthSource
+from egoloc.geometry.localize import backproject, box_center
+from egoloc.geometry.pose import invert_pose, transform_points
+from egoloc.geometry.sfm.record import ClipPoses
+from egoloc.retrieval.result import QueryResponse, SelectedFrame
+
+log = logging.getLogger("egoloc.consensus")
+
+BoxScorer = Callable[[list[int], list[np.ndarray]], list[float]]
+"""``score_boxes(frames, boxes) -> scores``: the head's similarity of one box per frame."""
+
+
+@dataclass(frozen=True)
+class LiftedCandidates:
+    """A query's candidates that became 3D points.
+
+    Attributes:
+        points: ``(P, 3)`` world points (the clip's world frame).
+        scores: ``(P,)`` their detection scores.
+        frames: ``(P,)`` their clip frames.
+        boxes: ``(P, 4)`` their boxes (original pixels).
+        depths: ``(P,)`` their object depths (camera z).
+        sigmas: ``(P,)`` position uncertainty (``relative_sigma`` x depth).
+        considered: candidates scoring at least ``min_score``.
+        no_pose: of those, how many were in a frame without a pose.
+        no_depth: of those, how many had no object depth.
+    """
+
+    points: np.ndarray
+    scores: np.ndarray
+    frames: np.ndarray
+    boxes: np.ndarray
+    depths: np.ndarray
+    sigmas: np.ndarray
+    considered: int
+    no_pose: int
+    no_depth: int
+
+
+@dataclass(frozen=True)
+class ClipDecision:
+    """What the clip-level decision found for one query.
+
+    Attributes:
+        response: the query's response with the chosen hypothesis' last run selected.
+        hypotheses: every hypothesis, by decreasing support.
+        chosen: the index of the chosen one in ``hypotheses``, or ``None``.
+        anchor: ``(3,)`` the visual crop lifted to 3D, or ``None``.
+        lifted: the lifted candidates (counts of those without pose or depth included).
+        reason: why no hypothesis was chosen, else ``None``.
+    """
+
+    response: QueryResponse
+    hypotheses: list[Hypothesis]
+    chosen: int | None
+    anchor: np.ndarray | None
+    lifted: LiftedCandidates
+    reason: str | None = None
+
+    def summary(self) -> dict[str, Any]:
+        """JSON-ready figures: the clusters (for the report's map) and the counts."""
+        return {
+            "chosen": self.chosen,
+            "reason": self.reason,
+            "anchor": None if self.anchor is None else [float(x) for x in self.anchor],
+            "candidates": self.lifted.considered,
+            "lifted": int(self.lifted.points.shape[0]),
+            "no_pose": self.lifted.no_pose,
+            "no_depth": self.lifted.no_depth,
+            "hypotheses": [h.summary() for h in self.hypotheses[:8]],
+        }
+
+
+def lift_candidates(
+    response: QueryResponse,
+    poses: ClipPoses,
+    depth: DepthSource,
+    config: ConsensusConfig,
+    read_image: Callable[[int], np.ndarray] | None = None,
+) -> LiftedCandidates:
+    """Lift a query's candidates scoring at least ``config.min_score`` to world points.
+
+    Args:
+        response: the query's scored signal (its candidates; without them, the top-1 boxes).
+        poses: the clip's poses.
+        depth: the object-depth source.
+        config: ``min_score`` and ``relative_sigma``.
+        read_image: ``read_image(frame)`` for depth sources that need the image.
+
+    Returns:
+        The lifted candidates and the counts of those that could not be lifted.
+    """
+    boxes, scores = response.candidates()
+    pts, sc, fr, bx, dp = [], [], [], [], []
+    considered = no_pose = no_depth = 0
+    camera = poses.camera
+    for j, frame in enumerate(response.frames.tolist()):
+        keep = (scores[j] >= config.min_score) & np.isfinite(boxes[j]).all(1)
+        if not keep.any():
+            continue
+        considered += int(keep.sum())
+        T = poses.pose(frame)
+        if T is None or camera is None:
+            no_pose += int(keep.sum())
+            continue
+        image = read_image(frame) if read_image is not None else None
+        for c in np.flatnonzero(keep):
+            est = depth.object_depth(frame, boxes[j, c], image)
+            if est is None or not np.isfinite(est.depth) or est.depth <= 0:
+                no_depth += 1
+                continue
+            pts.append(backproject(box_center(boxes[j, c]), est.depth, camera, T))
+            sc.append(float(scores[j, c]))
+            fr.append(frame)
+            bx.append(boxes[j, c])
+            dp.append(float(est.depth))
+    return LiftedCandidates(
+        points=np.array(pts, dtype=np.float64).reshape(-1, 3),
+        scores=np.array(sc, dtype=np.float64),
+        frames=np.array(fr, dtype=np.int64),
+        boxes=np.array(bx, dtype=np.float64).reshape(-1, 4),
+        depths=np.array(dp, dtype=np.float64),
+        sigmas=config.relative_sigma * np.array(dp, dtype=np.float64),
+        considered=considered,
+        no_pose=no_pose,
+        no_depth=no_depth,
+    )
+
+
+TYPICAL_DEPTH_M = 2.0
+"""The assumed median distance (metres) from the camera to what it sees, indoors: the size of
+a reconstruction unit when nothing else gives it (:func:`scene_units_per_metre`)."""
+
+
+def scene_units_per_metre(poses: ClipPoses, frames: int = 30) -> float:
+    """A reconstruction's units per metre when no metric scale is known: the median z-depth
+    of the sparse points seen from up to ``frames`` posed frames, taken as
+    :data:`TYPICAL_DEPTH_M` (1 when there is no point)."""
+    posed = poses.frame_numbers[poses.posed]
+    depths = []
+    for f in posed[np.linspace(0, posed.size - 1, min(frames, posed.size)).astype(int)]:
+        T = poses.pose(int(f))
+        _, ids = poses.observations(int(f))
+        if T is None or len(ids) == 0:
+            continue
+        pts = poses.points3d[np.asarray(ids, dtype=np.int64)]
+        depths.append(transform_points(invert_pose(T), pts)[:, 2])
+    if not depths:
+        return 1.0
+    z = np.concatenate(depths)
+    z = z[np.isfinite(z) & (z > 0)]
+    return float(np.median(z)) / TYPICAL_DEPTH_M if z.size else 1.0
+
+
+def lift_crop(
+    crop: tuple[int, np.ndarray] | None, poses: ClipPoses, depth: DepthSource
+) -> np.ndarray | None:
+    """The visual crop's box centre in 3D: ``crop = (frame, box (4,))`` in the clip (original
+    pixels); ``None`` without a crop frame, its pose or its depth."""
+    if crop is None or poses.camera is None:
+        return None
+    frame, box = crop
+    T = poses.pose(int(frame))
+    if T is None:
+        return None
+    est = depth.object_depth(int(frame), np.asarray(box, dtype=np.float64), None)
+    if est is None or not np.isfinite(est.depth) or est.depth <= 0:
+        return None
+    return backproject(box_center(box), est.depth, poses.camera, T)
+
+
+def _prefer_crop(
+    hypotheses: list[Hypothesis], anchor: np.ndarray | None, config: ConsensusConfig
+) -> Hypothesis | None:
+    """The supported hypothesis nearest the lifted visual crop, within ``crop_radius``."""
+    if anchor is None or config.crop_radius <= 0:
+        return None
+    near = [
+        h
+        for h in hypotheses
+        if eligible_hypothesis(h, config)
+        and np.linalg.norm(h.centre - anchor) <= config.crop_radius
+    ]
+    return min(near, key=lambda h: float(np.linalg.norm(h.centre - anchor)), default=None)
+
+
+def _redetect(
+    response: QueryResponse,
+    chosen: Hypothesis,
+    members: np.ndarray,
+    lifted: LiftedCandidates,
+    poses: ClipPoses,
+    config: ConsensusConfig,
+    score_boxes: BoxScorer,
+) -> QueryResponse:
+    """Re-detection around the chosen place's last run: in the searched frames within
+    ``redetect_window`` of the run that it has no view of, the place is projected (a box of
+    the run's boxes' size in metres, at that frame's depth) and the head scores the box; those
+    scoring ``redetect_min_score`` join the response, which is then the last run again. The
+    response's signal shows, in each of its frames, the chosen box and its score."""
+    camera = poses.camera
+    assert camera is not None
+    run = [s.frame for s in response.selected]
+    # the object's extent in world units: box sides times depth over focal length
+    sides = (lifted.boxes[members, 2:] - lifted.boxes[members, :2]) * lifted.depths[members, None]
+    extent = np.median(sides, axis=0) / camera.focal
+    searched = response.frames
+    near = searched[
+        (searched >= run[0] - config.redetect_window)
+        & (searched <= run[-1] + config.redetect_window)
+        & ~np.isin(searched, run)
+    ]
+    tries, boxes = [], []
+    for frame in near.tolist():
+        T = poses.pose(frame)
+        if T is None:
+            continue
+        pc = transform_points(invert_pose(T), chosen.centre[None])[0]
+        if pc[2] <= 0:
+            continue
+        uv = camera.project(pc)
+        if not camera.in_image(uv):
+            continue
+        half = extent * camera.focal / pc[2] / 2
+        tries.append(frame)
+        boxes.append(np.r_[uv - half, uv + half])
+    found = {}
+    if tries:
+        for frame, box, score in zip(tries, boxes, score_boxes(tries, boxes), strict=True):
+            if score >= config.redetect_min_score:
+                found[frame] = SelectedFrame(frame, _box4(box), float(score))
+    if not found:
+        return response
+    merged = {s.frame: s for s in response.selected} | found
+    keep = last_run(np.array(sorted(merged)), config.max_gap)
+    selected = [merged[int(f)] for f in keep]
+    scores, boxes_arr = response.scores.copy(), response.boxes.copy()
+    idx = np.searchsorted(response.frames, [s.frame for s in selected])
+    scores[idx] = [s.score for s in selected]
+    boxes_arr[idx] = [s.box for s in selected]
+    log.debug("%s: re-detection added %d frames", response.query_id, len(found))
+    return dataclasses.replace(response, selected=selected, scores=scores, boxes=boxes_arr)
+
+
+def _box4(box: np.ndarray) -> tuple[float, float, float, float]:
+    x1, y1, x2, y2 = (float(v) for v in box)
+    return x1, y1, x2, y2
+
+
+def decide(
+    response: QueryResponse,
+    poses: ClipPoses,
+    depth: DepthSource,
+    config: ConsensusConfig,
+    *,
+    crop: tuple[int, np.ndarray] | None = None,
+    read_image: Callable[[int], np.ndarray] | None = None,
+    units_per_metre: float = 1.0,
+    score_boxes: BoxScorer | None = None,
+) -> ClipDecision:
+    """The clip-level decision for one query.
+
+    Args:
+        response: the query's scored signal with its candidates.
+        poses: the clip's poses (registered: the bandwidth is in metres).
+        depth: the object-depth source that lifts the candidates.
+        config: clustering and choice settings.
+        crop: ``(frame, box (4,))`` of the visual crop in the clip, to recognise the object's
+            cluster (``None``: a query photo from elsewhere).
+        read_image: for depth sources that need the image.
+        units_per_metre: the poses' world units per metre (1 once registered to the scan);
+            the config's distances are in metres.
+        score_boxes: ``score_boxes(frames, boxes) -> scores``, the head's similarity of given
+            boxes (one ``(4,)`` box per frame), for ``config.redetect``.
+
+    Returns:
+        The decision; its ``response`` has ``strategy="consensus"`` and the selected frames
+        (none, with a ``note``, when nothing is supported).
+    """
+    if units_per_metre != 1.0:
+        config = dataclasses.replace(
+            config,
+            bandwidth=config.bandwidth * units_per_metre,
+            crop_radius=config.crop_radius * units_per_metre,
+        )
+    lifted = lift_candidates(response, poses, depth, config, read_image)
+    first = int(response.frames[0]) if response.frames.size else 0
+    hyps = find_hypotheses(
+        lifted.points,
+        lifted.scores,
+        lifted.frames,
+        config,
+        sigmas=lifted.sigmas,
+        frame_range=(first, response.query_frame),
+    )
+    anchor = lift_crop(crop, poses, depth)
+    chosen = _prefer_crop(hyps, anchor, config) or choose_hypothesis(hyps, config)
+
+    def empty(reason: str) -> ClipDecision:
+        _, scores = response.candidates()
+        reason += f" (best score {float(scores.max()) if scores.size else 0.0:.2f})"
+        note = "; ".join(n for n in (response.note, reason) if n)
+        out = dataclasses.replace(response, selected=[], strategy="consensus", note=note)
+        return ClipDecision(out, hyps, None, anchor, lifted, reason)
+
+    if chosen is None:
+        if lifted.considered == 0:
+            return empty(
+                f"no candidate scores at least the consensus min_score {config.min_score:g}"
+            )
+        if lifted.points.shape[0] == 0:
+            why = "no pose" if lifted.no_pose == lifted.considered else "no depth"
+            return empty(f"no candidate could be lifted to 3D ({why})")
+        return empty(
+            f"no hypothesis is seen in {config.min_frames} frames or more with a view scoring "
+            f"at least {config.min_best_score:g}"
+        )
+    run = last_run(chosen.frames, config.max_gap)
+    members = chosen.members[np.isin(lifted.frames[chosen.members], run)]
+    selected = []
+    for frame in run.tolist():
+        here = members[lifted.frames[members] == frame]
+        best = here[np.argmax(lifted.scores[here])]
+        selected.append(
+            SelectedFrame(int(frame), _box4(lifted.boxes[best]), float(lifted.scores[best]))
+        )
+    out = dataclasses.replace(response, selected=selected, strategy="consensus")
+    if config.redetect and score_boxes is not None:
+        out = _redetect(out, chosen, members, lifted, poses, config, score_boxes)
+    index = next(i for i, h in enumerate(hyps) if h is chosen)
+    log.debug(
+        "%s: hypothesis %d of %d (support %.2f, %d frames), %d response frames",
+        response.query_id,
+        index,
+        len(hyps),
+        chosen.support,
+        chosen.frames.size,
+        len(selected),
+    )
+    return ClipDecision(out, hyps, index, anchor, lifted)

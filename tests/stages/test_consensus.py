@@ -1,0 +1,183 @@
+"""The clip-level decision on small hand-built clips: poses looking at an object and a decoy,
+candidates placed on either, and a depth source that knows both."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from egoloc.geometry.camera import Camera
+from egoloc.geometry.consensus import ConsensusConfig
+from egoloc.geometry.depth import DepthEstimate
+from egoloc.geometry.pose import look_at
+from egoloc.geometry.sfm.record import ClipPoses
+from egoloc.geometry.sim3 import Sim3
+from egoloc.retrieval.result import QueryResponse
+from egoloc.stages.consensus import decide
+from egoloc.stages.localize import localize
+from egoloc.vq3d import LocalizationConfig
+
+CAM = Camera.pinhole(100.0, 100.0, 80.0, 60.0, 160, 120)
+OBJECT = np.array([1.0, 2.0, 0.8])
+DECOY = np.array([-1.0, 1.5, 0.9])
+FRAMES = 12  # frames 0..10 are searched (query frame 11); frame 11 is the crop's
+
+
+def _poses() -> ClipPoses:
+    poses = ClipPoses.unposed(np.arange(FRAMES), CAM)
+    target = (OBJECT + DECOY) / 2
+    for f in range(FRAMES):
+        a = -0.5 + f / FRAMES  # a walk along an arc in front of both
+        eye = target + np.array([4 * np.sin(a), -4 * np.cos(a), 0.8])
+        poses.T_world_cam[f] = look_at(eye, target)
+    poses.source[:] = "mapper"
+    poses.model_id[:] = 0
+    poses.sim3 = Sim3.identity()
+    return poses
+
+
+class PointDepth:
+    """Knows the depth of the object and the decoy: a box around one of them gets its z."""
+
+    name = "points"
+
+    def __init__(self, poses: ClipPoses, points=(OBJECT, DECOY)):
+        self.poses, self.points = poses, points
+
+    def object_depth(self, frame, box, image=None):
+        T = self.poses.pose(frame)
+        for p in self.points:
+            pc = (np.linalg.inv(T) @ np.r_[p, 1.0])[:3]
+            u, v = CAM.project(pc)
+            if box[0] <= u <= box[2] and box[1] <= v <= box[3]:
+                return DepthEstimate(float(pc[2]), 10, "points")
+        return None
+
+
+def _box(poses: ClipPoses, frame: int, point: np.ndarray) -> np.ndarray:
+    u, v = CAM.project((np.linalg.inv(poses.T_world_cam[frame]) @ np.r_[point, 1.0])[:3])
+    assert 4 <= u <= CAM.width - 4 and 4 <= v <= CAM.height - 4, (frame, u, v)
+    return np.array([u - 4, v - 4, u + 4, v + 4])
+
+
+def _response(poses, sightings: dict[int, list[tuple[np.ndarray, float]]]) -> QueryResponse:
+    """Frames 0..10 searched; ``sightings[frame]``: (point, score) candidates, best first."""
+    n, c = FRAMES - 1, 2
+    boxes = np.full((n, c, 4), np.nan, np.float32)
+    scores = np.zeros((n, c), np.float32)
+    for f, cands in sightings.items():
+        for j, (point, score) in enumerate(cands):
+            boxes[f, j], scores[f, j] = _box(poses, f, point), score
+    return QueryResponse(
+        "clip", 0, "1", FRAMES - 1, np.arange(n), scores[:, 0], boxes[:, 0],
+        candidate_boxes=boxes, candidate_scores=scores,
+    )  # fmt: skip
+
+
+def test_a_supported_place_beats_a_single_high_scoring_outlier():
+    poses = _poses()
+    sightings = {f: [(OBJECT, 0.4)] for f in range(6)}
+    sightings[8] = [(DECOY, 0.95)]  # the best box of the clip, and its most recent
+    response = _response(poses, sightings)
+    assert response.scores.argmax() == 8  # the per-frame winner is the decoy
+    decision = decide(response, poses, PointDepth(poses), ConsensusConfig())
+    assert [s.frame for s in decision.response.selected] == list(range(6))
+    assert decision.response.strategy == "consensus"
+    assert decision.hypotheses[decision.chosen].support == pytest.approx(2.4, abs=1e-5)
+    loc = localize(decision.response, poses, LocalizationConfig(), lambda f: None)
+    # the localisation stage fuses the chosen views (its own SfM depth: none here, so use ours)
+    assert loc.world is None and "depth" in loc.reason
+    from egoloc.vq3d import localize_query
+
+    loc = localize_query(decision.response, poses, PointDepth(poses), LocalizationConfig())
+    np.testing.assert_allclose(loc.world, OBJECT, atol=1e-6)
+
+
+def test_the_crop_place_recognises_the_object_among_two_supported_places():
+    poses = _poses()
+    sightings = {f: [(OBJECT, 0.5)] for f in range(0, 4)}
+    sightings |= {f: [(DECOY, 0.5)] for f in range(6, 10)}  # seen later: recency picks it
+    response = _response(poses, sightings)
+    depth = PointDepth(poses)
+    late = decide(response, poses, depth, ConsensusConfig())
+    assert [s.frame for s in late.response.selected] == [6, 7, 8, 9]
+    crop = (FRAMES - 1, _box(poses, FRAMES - 1, OBJECT))  # the crop's frame, after the query
+    chosen = decide(response, poses, depth, ConsensusConfig(), crop=crop)
+    assert [s.frame for s in chosen.response.selected] == [0, 1, 2, 3]
+    np.testing.assert_allclose(chosen.anchor, OBJECT, atol=1e-6)
+    # the crop alone never answers: with no sighting near it, the consensus decides
+    away = decide(response, poses, PointDepth(poses, (DECOY,)), ConsensusConfig(), crop=crop)
+    assert away.anchor is None or np.linalg.norm(away.anchor - OBJECT) > 0.5
+    off = ConsensusConfig(crop_radius=0.0)
+    assert [s.frame for s in decide(response, poses, depth, off, crop=crop).response.selected] == [
+        6, 7, 8, 9,
+    ]  # fmt: skip
+
+
+def test_no_pose_no_depth_and_no_support_give_no_answer_with_the_reason():
+    poses = _poses()
+    sightings = {f: [(OBJECT, 0.5)] for f in range(5)}
+    unposed = ClipPoses.unposed(np.arange(FRAMES), CAM)
+    d = decide(_response(poses, sightings), unposed, PointDepth(poses), ConsensusConfig())
+    assert d.response.selected == [] and d.chosen is None and "no pose" in d.reason
+    assert d.lifted.no_pose == 5
+    d = decide(_response(poses, sightings), poses, PointDepth(poses, ()), ConsensusConfig())
+    assert d.response.selected == [] and "no depth" in d.reason and d.lifted.no_depth == 5
+    assert "no depth" in d.response.note
+    lone = {3: [(OBJECT, 0.9)], 7: [(DECOY, 0.9)]}  # two places, each seen once
+    d = decide(_response(poses, lone), poses, PointDepth(poses), ConsensusConfig())
+    assert d.response.selected == [] and "no hypothesis" in d.reason
+    weak = {f: [(OBJECT, 0.1)] for f in range(5)}
+    d = decide(_response(poses, weak), poses, PointDepth(poses), ConsensusConfig())
+    assert "min_score 0.2 (best score 0.10)" in d.reason
+    d = decide(_response(poses, sightings), poses, PointDepth(poses),
+               ConsensusConfig(min_best_score=0.6))  # fmt: skip
+    assert d.chosen is None and "scoring at least 0.6" in d.reason
+
+
+def test_distances_in_metres_follow_the_units_of_the_poses():
+    poses = _poses()
+    sightings = {f: [(OBJECT, 0.5)] for f in range(4)}
+    sightings |= {f: [(OBJECT + [0.8, 0, 0], 0.5)] for f in range(4, 8)}
+    points = (OBJECT, OBJECT + [0.8, 0, 0])
+    response = _response(poses, sightings)
+    metres = decide(response, poses, PointDepth(poses, points), ConsensusConfig())
+    assert len(metres.hypotheses) == 2  # 0.8 m apart, bandwidth 0.25 m: two places
+    units = decide(
+        response, poses, PointDepth(poses, points), ConsensusConfig(), units_per_metre=4.0
+    )  # 0.8 units are 0.2 m: one place
+    assert len(units.hypotheses) == 1 and units.hypotheses[0].frames.size == 8
+
+
+def test_redetection_adds_the_frames_the_proposals_missed():
+    poses = _poses()
+    sightings = {f: [(OBJECT, 0.5)] for f in (0, 1, 2, 4, 5)}  # frame 3: no proposal on it
+    sightings[3] = [(DECOY, 0.3)]
+    response = _response(poses, sightings)
+    asked = []
+
+    def score_boxes(frames, boxes):  # the head: the object is visible up to frame 7
+        asked.extend(frames)
+        out = []
+        for f, b in zip(frames, boxes, strict=True):
+            u, v = CAM.project((np.linalg.inv(poses.T_world_cam[f]) @ np.r_[OBJECT, 1.0])[:3])
+            inside = b[0] <= u <= b[2] and b[1] <= v <= b[3]
+            out.append(0.7 if inside and f <= 7 else 0.05)
+        return out
+
+    depth = PointDepth(poses)
+    plain = decide(response, poses, depth, ConsensusConfig(max_gap=1))
+    assert [s.frame for s in plain.response.selected] == [0, 1, 2, 4, 5]
+    conf = ConsensusConfig(max_gap=1, redetect=True, redetect_window=3)
+    d = decide(response, poses, depth, conf, score_boxes=score_boxes)
+    assert sorted(asked) == [3, 6, 7, 8]  # the run's gap and 3 frames after it
+    frames = [s.frame for s in d.response.selected]
+    assert frames == [0, 1, 2, 3, 4, 5, 6, 7]
+    added = {s.frame: s for s in d.response.selected}[3]
+    assert added.score == pytest.approx(0.7)
+    # the box is the object's, of the size of the run's boxes, and the signal shows it
+    np.testing.assert_allclose(added.box, _box(poses, 3, OBJECT), atol=0.5)
+    assert d.response.scores[3] == pytest.approx(0.7)
+    np.testing.assert_allclose(d.response.boxes[3], added.box, atol=1e-4)
+    # without a scorer (or with it off) nothing is asked
+    assert decide(response, poses, depth, conf).response.selected == plain.response.selected
