@@ -25,7 +25,7 @@ pipeline:
     min_score: 0.2
     relative_sigma: 0.05
     min_frames: 2
-    recency: 0.6        # the most recent place supported >= 0.6 x the best wins
+    recency: 0.8        # the most recent place supported >= 0.8 x the best wins
     max_gap: 5
     crop_radius: 0.5    # the visual crop's own place recognises the object's cluster
   localization:

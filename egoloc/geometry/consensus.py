@@ -68,7 +68,7 @@ class ConsensusConfig:
     min_score: float = 0.2
     relative_sigma: float = 0.05
     min_frames: int = 2
-    recency: float = 0.6
+    recency: float = 0.8
     max_gap: int = 5
     crop_radius: float = 0.5
     min_best_score: float = 0.0

@@ -194,19 +194,90 @@ def scene_units_per_metre(poses: ClipPoses, frames: int = 30) -> float:
 
 def lift_crop(
     crop: tuple[int, np.ndarray] | None, poses: ClipPoses, depth: DepthSource
-) -> np.ndarray | None:
-    """The visual crop's box centre in 3D: ``crop = (frame, box (4,))`` in the clip (original
-    pixels); ``None`` without a crop frame, its pose or its depth."""
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """The visual crop in 3D: ``crop = (frame, box (4,))`` in the clip (original pixels).
+
+    Returns:
+        ``(centre (3,), extent (2,))``: its box centre back-projected, and the box's width and
+        height in world units at that depth; ``None`` without a crop frame, its pose or its
+        depth.
+    """
     if crop is None or poses.camera is None:
         return None
     frame, box = crop
+    box = np.asarray(box, dtype=np.float64)
     T = poses.pose(int(frame))
     if T is None:
         return None
-    est = depth.object_depth(int(frame), np.asarray(box, dtype=np.float64), None)
+    est = depth.object_depth(int(frame), box, None)
     if est is None or not np.isfinite(est.depth) or est.depth <= 0:
         return None
-    return backproject(box_center(box), est.depth, poses.camera, T)
+    extent = (box[2:] - box[:2]) * est.depth / poses.camera.focal
+    return backproject(box_center(box), est.depth, poses.camera, T), extent
+
+
+def _project_box(
+    poses: ClipPoses, frame: int, centre: np.ndarray, extent: np.ndarray
+) -> np.ndarray | None:
+    """``(4,)`` the box a world point of ``extent (2,)`` (world units) makes in a frame, or
+    ``None`` (no pose, behind the camera, outside the image)."""
+    camera, T = poses.camera, poses.pose(frame)
+    if camera is None or T is None:
+        return None
+    pc = transform_points(invert_pose(T), centre[None])[0]
+    if pc[2] <= 0:
+        return None
+    uv = camera.project(pc)
+    if not camera.in_image(uv):
+        return None
+    half = extent * camera.focal / pc[2] / 2
+    return np.r_[uv - half, uv + half]
+
+
+def _crop_place_seen(
+    response: QueryResponse,
+    anchor: tuple[np.ndarray, np.ndarray],
+    poses: ClipPoses,
+    config: ConsensusConfig,
+    score_boxes: BoxScorer,
+    frames: int = 48,
+) -> tuple[Hypothesis, dict[int, np.ndarray]] | None:
+    """Re-detection at the crop's place when no candidate cluster is there: the place is
+    projected into up to ``frames`` searched frames (spread over the search window) and the
+    head scores the box; the place is a hypothesis when ``min_frames`` of them score
+    ``redetect_min_score``. An object moved after the query frame was not there before it,
+    so its crop's place gets no such sightings.
+
+    Returns:
+        The hypothesis and the box of each of its frames, or ``None``.
+    """
+    centre, extent = anchor
+    searched = response.frames
+    pick = searched[np.linspace(0, searched.size - 1, min(frames, searched.size)).astype(int)]
+    tries, boxes = [], []
+    for frame in np.unique(pick).tolist():
+        box = _project_box(poses, frame, centre, extent)
+        if box is not None:
+            tries.append(frame)
+            boxes.append(box)
+    if not tries:
+        return None
+    scores = np.array(score_boxes(tries, boxes))
+    seen = scores >= config.redetect_min_score
+    if seen.sum() < config.min_frames:
+        return None
+    frames_seen = np.array(tries)[seen]
+    first = int(searched[0])
+    hypothesis = Hypothesis(
+        centre=centre,
+        members=np.zeros(0, dtype=np.int64),
+        frames=frames_seen,
+        frame_scores=scores[seen],
+        support=float(scores[seen].sum()),
+        span=float((frames_seen[-1] - frames_seen[0]) / max(response.query_frame - first, 1)),
+        best_score=float(scores[seen].max()),
+    )
+    return hypothesis, {f: b for f, b, ok in zip(tries, boxes, seen, strict=True) if ok}
 
 
 def _prefer_crop(
@@ -252,18 +323,10 @@ def _redetect(
     ]
     tries, boxes = [], []
     for frame in near.tolist():
-        T = poses.pose(frame)
-        if T is None:
-            continue
-        pc = transform_points(invert_pose(T), chosen.centre[None])[0]
-        if pc[2] <= 0:
-            continue
-        uv = camera.project(pc)
-        if not camera.in_image(uv):
-            continue
-        half = extent * camera.focal / pc[2] / 2
-        tries.append(frame)
-        boxes.append(np.r_[uv - half, uv + half])
+        box = _project_box(poses, frame, chosen.centre, extent)
+        if box is not None:
+            tries.append(frame)
+            boxes.append(box)
     found = {}
     if tries:
         for frame, box, score in zip(tries, boxes, score_boxes(tries, boxes), strict=True):
@@ -285,6 +348,29 @@ def _redetect(
 def _box4(box: np.ndarray) -> tuple[float, float, float, float]:
     x1, y1, x2, y2 = (float(v) for v in box)
     return x1, y1, x2, y2
+
+
+def _at_crop_place(
+    response: QueryResponse,
+    place: tuple[Hypothesis, dict[int, np.ndarray]],
+    hyps: list[Hypothesis],
+    anchor: np.ndarray | None,
+    lifted: LiftedCandidates,
+    config: ConsensusConfig,
+) -> ClipDecision:
+    """The decision when re-detection saw the object at the crop's place before the query
+    frame: the last run of its re-detected frames, with their boxes, is the response."""
+    hypothesis, boxes = place
+    run = set(last_run(hypothesis.frames, config.max_gap).tolist())
+    selected = [
+        SelectedFrame(frame, _box4(boxes[frame]), float(score))
+        for frame, score in zip(
+            hypothesis.frames.tolist(), hypothesis.frame_scores.tolist(), strict=True
+        )
+        if frame in run
+    ]
+    out = dataclasses.replace(response, selected=selected, strategy="consensus")
+    return ClipDecision(out, [*hyps, hypothesis], len(hyps), anchor, lifted)
 
 
 def decide(
@@ -333,8 +419,14 @@ def decide(
         sigmas=lifted.sigmas,
         frame_range=(first, response.query_frame),
     )
-    anchor = lift_crop(crop, poses, depth)
-    chosen = _prefer_crop(hyps, anchor, config) or choose_hypothesis(hyps, config)
+    lifted_crop = lift_crop(crop, poses, depth)
+    anchor = None if lifted_crop is None else lifted_crop[0]
+    chosen = _prefer_crop(hyps, anchor, config)
+    if chosen is None and lifted_crop is not None and config.redetect and score_boxes:
+        confirmed = _crop_place_seen(response, lifted_crop, poses, config, score_boxes)
+        if confirmed is not None:
+            return _at_crop_place(response, confirmed, hyps, anchor, lifted, config)
+    chosen = chosen or choose_hypothesis(hyps, config)
 
     def empty(reason: str) -> ClipDecision:
         _, scores = response.candidates()

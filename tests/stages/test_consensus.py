@@ -181,3 +181,28 @@ def test_redetection_adds_the_frames_the_proposals_missed():
     np.testing.assert_allclose(d.response.boxes[3], added.box, atol=1e-4)
     # without a scorer (or with it off) nothing is asked
     assert decide(response, poses, depth, conf).response.selected == plain.response.selected
+
+
+def test_redetection_confirms_the_crop_place_only_where_the_head_saw_the_object_before():
+    poses = _poses()
+    # the candidates only ever gather on the decoy; the object was missed by every proposal
+    response = _response(poses, {f: [(DECOY, 0.4)] for f in range(0, 8)})
+    crop = (FRAMES - 1, _box(poses, FRAMES - 1, OBJECT))
+    conf = ConsensusConfig(redetect=True, redetect_min_score=0.3)
+
+    def head(present):
+        def score_boxes(frames, boxes):
+            out = []
+            for f, b in zip(frames, boxes, strict=True):
+                u, v = CAM.project((np.linalg.inv(poses.T_world_cam[f]) @ np.r_[OBJECT, 1.0])[:3])
+                out.append(0.6 if f in present and b[0] <= u <= b[2] and b[1] <= v <= b[3] else 0.1)
+            return out
+
+        return score_boxes
+
+    seen = decide(response, poses, PointDepth(poses), conf, crop=crop, score_boxes=head({4, 5, 6}))
+    assert [s.frame for s in seen.response.selected] == [4, 5, 6]
+    assert np.linalg.norm(seen.hypotheses[seen.chosen].centre - OBJECT) < 1e-6
+    # moved after the query frame: the head never saw it at the crop's place before
+    moved = decide(response, poses, PointDepth(poses), conf, crop=crop, score_boxes=head(set()))
+    assert [s.frame for s in moved.response.selected] == list(range(8))  # the decoy's place
