@@ -24,7 +24,6 @@ JSON (``ablations.md``, ``ablations.json``).
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import logging
 from collections.abc import Callable
@@ -41,6 +40,7 @@ from egoloc.pipeline import (
     run_dataset,
 )
 from egoloc.stages.models import Models, load_models
+from egoloc.utils.argv import underscored
 from egoloc.utils.io import atomic_write, write_json
 
 log = logging.getLogger("egoloc.ablation")
@@ -205,40 +205,56 @@ def format_tables(tables: dict[str, list[dict[str, Any]]]) -> str:
     return "\n".join(lines)
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--data", required=True, type=Path, help="dataset folder (manifest.json)")
-    parser.add_argument("--out", required=True, type=Path, help="output folder")
-    parser.add_argument("--model", type=Path, default=None, help="retrieval checkpoint")
-    parser.add_argument(
-        "--tables", default=",".join(TABLES), help=f"comma list of {', '.join(TABLES)}"
-    )
-    parser.add_argument("--depth-weights", type=Path, default=None, help="depth network checkpoint")
-    parser.add_argument("--device", default="cpu")
+def main(
+    data: Path,
+    out: Path,
+    model: Path | None = None,
+    tables: list[str] | None = None,
+    depth_weights: Path | None = None,
+    device: str = "cpu",
+    pipeline: PipelineConfig = PipelineConfig(),  # noqa: B008 - frozen, so safe as a default
+) -> dict[str, list[dict[str, Any]]]:
+    """Run the ablation tables on a dataset with ground truth and write them.
 
+    Args:
+        data: the dataset folder (its ``manifest.json``); its VQ3D file must have ground truth.
+        out: the output folder: ``ablations.md``, ``ablations.json``, the caches in ``work/``.
+        model: the retrieval checkpoint (default: the shipped one).
+        tables: which tables (default: all of :data:`TABLES`).
+        depth_weights: a depth network checkpoint, for the ``network`` row.
+        device: where the networks run.
+        pipeline: the settings every row starts from (the pipeline's default).
 
-def run(args: argparse.Namespace) -> int:
+    Returns:
+        The tables, as :func:`run_ablations` gives them.
+    """
     from egoloc.data.manifest import Manifest
     from egoloc.errors import InputError
 
-    tables = [t.strip() for t in args.tables.split(",") if t.strip()]
-    unknown = [t for t in tables if t not in TABLES]
+    names = list(TABLES) if tables is None else tables
+    unknown = [t for t in names if t not in TABLES]
     if unknown:
         raise InputError("--tables", None, f"names among {', '.join(TABLES)}", unknown)
-    dataset = Dataset.from_manifest(Manifest.load(args.data))
+    dataset = Dataset.from_manifest(Manifest.load(data))
     if not all(q.is_annotated for q in dataset.vq3d.queries):
         raise InputError(
-            dataset.vq3d.path or args.data, "3d_annotation_1", "a VQ3D file with ground truth"
+            dataset.vq3d.path or data, "3d_annotation_1", "a VQ3D file with ground truth"
         )
     models = load_models(
-        args.model,
-        depth=args.depth_weights is not None,
-        depth_weights=args.depth_weights,
-        device=args.device,
+        model, depth=depth_weights is not None, depth_weights=depth_weights, device=device
     )
-    result = run_ablations(dataset, models, args.out / "work", PipelineConfig(), tables)
-    text = format_tables(result)
-    with atomic_write(args.out / "ablations.md") as f:
-        f.write("# Ablations\n\n" + text)
-    write_json(args.out / "ablations.json", result)
-    print(text)
+    result = run_ablations(dataset, models, out / "work", pipeline, names)
+    with atomic_write(out / "ablations.md") as f:
+        f.write("# Ablations\n\n" + format_tables(result))
+    write_json(out / "ablations.json", result)
+    return result
+
+
+def cli(argv: list[str]) -> int:
+    """``egoloc ablate``: :func:`main` under jsonargparse (``--config YAML``, every
+    ``--pipeline.*`` setting; options may be spelled with dashes); prints the tables."""
+    from jsonargparse import CLI
+
+    result = CLI(main, args=underscored(argv), as_positional=False, prog="egoloc ablate")
+    print(format_tables(result))
     return 0

@@ -36,7 +36,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
         "where did I last see this object? (your video + a photo)",
     ),
 }
-OWN_PARSER = frozenset({"locate"})
+OWN_PARSER = frozenset({"locate", "ablate"})
 """Subcommands whose module parses its own arguments: ``cli(argv) -> int``."""
 
 

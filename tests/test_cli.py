@@ -31,3 +31,28 @@ def test_listing_the_commands_imports_none_of_them():
         f"sys.exit(any(m in sys.modules for m in {modules!r}))"
     )
     assert subprocess.run([sys.executable, "-c", code]).returncode == 0
+
+
+def test_ablate_is_a_typed_main_with_the_pipeline_section(tmp_path, capsys):
+    # a missing dataset is one line naming it, before any model is loaded
+    code = main(["ablate", "--data", str(tmp_path / "nope"), "--out", str(tmp_path / "out")])
+    err = capsys.readouterr().err
+    assert code == 2 and "nope" in err and "dataset folder" in err and len(err.splitlines()) == 1
+    code = main(["ablate", "--data", str(tmp_path), "--out", str(tmp_path), "--tables",
+                 "[decision, bogus]"])  # fmt: skip
+    assert code == 2 and "names among" in capsys.readouterr().err
+    # every pipeline setting is an option (dashes or underscores)
+    with pytest.raises(SystemExit) as e:
+        main(["ablate", "--help"])
+    assert e.value.code == 0
+    text = capsys.readouterr().out
+    assert "--pipeline.consensus.recency" in text and "--depth_weights" in text
+
+
+def test_underscored_spells_options_for_jsonargparse():
+    from egoloc.utils.argv import underscored
+
+    argv = ["--query-box=1,2", "--at-frame", "3", "--no-report", "x-y", "--", "--a-b"]
+    assert underscored(argv, {"--no-report": "--report=false"}) == [
+        "--query_box=1,2", "--at_frame", "3", "--report=false", "x-y", "--", "--a_b",
+    ]  # fmt: skip

@@ -22,6 +22,7 @@ from egoloc.locate.config import LocateConfig, default_pipeline
 from egoloc.locate.inputs import parse_box, parse_time
 from egoloc.locate.run import locate
 from egoloc.pipeline import PipelineConfig
+from egoloc.utils.argv import underscored
 
 PROG = "egoloc locate"
 USAGE = f"{PROG} --video VIDEO --query PHOTO [--config YAML] [options]"
@@ -88,21 +89,6 @@ def main(
     )
 
 
-def underscored(argv: Sequence[str]) -> list[str]:
-    """``argv`` with its options in jsonargparse's spelling: ``--query-box=1,2`` ->
-    ``--query_box=1,2``, ``--no-report`` -> ``--report=false``; values are left as they are."""
-    out = []
-    for arg in argv:
-        name, eq, value = arg.partition("=")
-        if not name.startswith("--") or name == "--":
-            out.append(arg)
-        elif name in ("--no-report", "--no_report") and not eq:
-            out.append("--report=false")
-        else:
-            out.append("--" + name[2:].replace("-", "_") + eq + value)
-    return out
-
-
 def cli(argv: Sequence[str]) -> int:
     """Run :func:`main` on ``argv`` and print the answer; the exit code says how it went
     (:mod:`egoloc.locate.answer`). A :class:`LocateError` is told in plain words, with what to
@@ -110,7 +96,13 @@ def cli(argv: Sequence[str]) -> int:
     from jsonargparse import CLI
 
     try:
-        answer = CLI(main, args=underscored(argv), as_positional=False, prog=PROG, usage=USAGE)
+        answer = CLI(
+            main,
+            args=underscored(argv, {"--no-report": "--report=false"}),
+            as_positional=False,
+            prog=PROG,
+            usage=USAGE,
+        )
     except LocateError as e:
         print(f"egoloc locate: {e.problem}\n  What to try: {e.advice}", file=sys.stderr)
         return e.exit_code
