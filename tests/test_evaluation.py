@@ -194,6 +194,26 @@ def test_invalid_predictions_are_counted_and_missing(ego4d_dir: Path, tmp_path: 
     assert sum(r.angle is not None for r in result.rows) == 162
 
 
+def test_a_huge_finite_prediction_is_invalid_not_an_overflow(
+    ego4d_dir: Path, tmp_path: Path
+) -> None:
+    """1e308 is finite, but its squared distance is not: the query is counted invalid and the
+    metrics stay finite and can be written (it ended in a JSON traceback)."""
+    submission = tmp_path / "submission.json"
+    fill_vq3d_template(ego4d_dir / VQ3D, _perfect_predictions(ego4d_dir / VQ3D), submission)
+    data = json.loads(submission.read_text())
+    qsets = data["videos"][0]["clips"][0]["annotations"][1]["query_sets"]
+    qsets["3"]["pred_3d_vec_world"] = [1e308, 0.0, 0.0]
+    qsets["1"]["query_frame_pose"][0][3] = -1e308
+    submission.write_text(json.dumps(data))
+    result = evaluate(ego4d_dir / VQ3D, submission)
+    assert result.counts["invalid"] == 2
+    assert all(v is None or math.isfinite(v) for v in result.metrics.values())
+    out = tmp_path / "metrics.json"
+    out.write_text(json.dumps(result.to_json(), allow_nan=False))  # the writer's strictness
+    assert json.loads(out.read_text())["metrics"]["n_world"] == 163
+
+
 def test_other_split_and_foreign_clips_refused(ego4d_dir: Path, tmp_path: Path) -> None:
     template = load_vq3d(ego4d_dir / TEMPLATE)
     test_sub = tmp_path / "test.json"

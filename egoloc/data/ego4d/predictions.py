@@ -142,6 +142,19 @@ class PredictionFile:
     clip_uids: frozenset[str]
 
 
+MAX_COORDINATE_M = 1e6
+"""The largest coordinate (metres) a prediction may hold: no scan is a thousand kilometres
+wide, and the metric's distances of larger finite numbers overflow (1e308 squared is
+infinite, and an infinite mean cannot be written as JSON)."""
+
+
+def _check_magnitude(values: np.ndarray, source: str, field: str) -> None:
+    if float(np.abs(values).max()) > MAX_COORDINATE_M:
+        raise InputError(
+            source, field, f"coordinates within +-{MAX_COORDINATE_M:g} m", values.tolist()
+        )
+
+
 def load_predictions(data: PathLike | Mapping[str, Any]) -> PredictionFile:
     """Read the predictions of a submission (a filled VQ3D template or annotation file).
 
@@ -174,6 +187,7 @@ def load_predictions(data: PathLike | Mapping[str, Any]) -> PredictionFile:
                 values[name] = readonly_array(q[key], shape, str(source), field)
                 if name == "query_pose":
                     _check_pose(values[name], str(source), field)
+                _check_magnitude(values[name], str(source), field)
             except InputError as e:
                 values.pop(name, None)
                 invalid[site.key] = str(e)
