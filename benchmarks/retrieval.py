@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import functools
 import json
 import logging
 import sys
@@ -49,13 +48,11 @@ from egoloc.data.synthetic.export import generate_world
 from egoloc.data.synthetic.settings import WorldSettings
 from egoloc.data.synthetic.truth import load_clip_truth, query_object
 from egoloc.models.module import DEFAULT_CHECKPOINT, SHIPPED_MODEL_SEEDS, RetrievalModel
-from egoloc.pipeline import Dataset, PipelineConfig, clip_poses
+from egoloc.pipeline import Dataset, PipelineConfig, clip_poses, decide_query
 from egoloc.retrieval.peaks import STRATEGIES, PeakConfig
 from egoloc.retrieval.result import QueryResponse, select_responses
 from egoloc.retrieval.scoring import ScoringConfig, model_identity, score_clip
-from egoloc.stages.consensus import decide
-from egoloc.stages.localize import query_depth
-from egoloc.stages.models import load_models
+from egoloc.stages.models import Models, load_models
 from egoloc.utils.io import write_json
 
 log = logging.getLogger("egoloc.benchmarks.retrieval")
@@ -92,22 +89,15 @@ def _decided(
     clip: str,
     queries: list[VQ2DQuery],
     responses: list[QueryResponse],
+    model: RetrievalModel,
     work: Path,
 ) -> list[QueryResponse]:
     """The pipeline's default selection of a clip's queries: the clip-level decision."""
     config = PipelineConfig()
     poses = clip_poses(dataset, clip, work, config.sfm)
-    read = functools.partial(dataset.frames.read, clip)
-    depth, reader = query_depth(config.localization, poses, read)
+    models = Models(model)
     return [
-        decide(
-            r,
-            poses,
-            depth,
-            config.consensus,
-            crop=(q.visual_crop.frame_number, q.visual_crop.xyxy),
-            read_image=reader,
-        ).response
+        decide_query(dataset, clip, q, r, poses, models, config).response
         for q, r in zip(queries, responses, strict=True)
     ]
 
@@ -135,7 +125,7 @@ def selection_figures(
         )
         for strategy in names:
             if strategy == "default":
-                chosen = _decided(dataset, clip, clip_queries, responses, work)
+                chosen = _decided(dataset, clip, clip_queries, responses, model, work)
             else:
                 chosen = select_responses(responses, clip_queries, PeakConfig(strategy=strategy))
             for q, r in zip(clip_queries, chosen, strict=True):

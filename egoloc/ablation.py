@@ -159,14 +159,12 @@ def run_figures(dataset: Dataset, results: list[ClipResult]) -> dict[str, Any]:
     """The official metrics of a run; with the synthetic truth also the median L2, the
     answers over 1 m and the failure classes (:mod:`egoloc.diagnostics`), all queries and
     moved/unmoved apart."""
-    metrics: dict[str, Any] = dict(
-        evaluate(dataset.vq3d, predictions_for(dataset, results)).metrics
-    )
     if dataset.manifest is None or dataset.manifest.ground_truth is None:
-        return metrics
+        return dict(evaluate(dataset.vq3d, predictions_for(dataset, results)).metrics)
     from egoloc.diagnostics import class_counts, classify, l2_summary
 
-    _, per_query = classify(dataset, results)
+    evaluation, per_query = classify(dataset, results)
+    metrics: dict[str, Any] = dict(evaluation.metrics)
     counts = class_counts(per_query)
     summary = l2_summary(per_query)
     metrics["median_l2"] = summary["median_l2"]

@@ -71,7 +71,9 @@ def classify(
             cls = _no_answer_class(None if loc is None else loc.reason)
         else:
             clip = q2.key.clip_uid
-            truth = truths.setdefault(clip, load_clip_truth(manifest, clip))
+            if clip not in truths:
+                truths[clip] = load_clip_truth(manifest, clip)
+            truth = truths[clip]
             target = gt[q3.key]
             assert target.box1 is not None
             answer_place = target.box1.center_scan

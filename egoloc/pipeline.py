@@ -32,8 +32,6 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from egoloc.data.ego4d.intrinsics import load_intrinsics
 from egoloc.data.ego4d.mapping import link_vq3d_to_vq2d, load_mapping
 from egoloc.data.ego4d.predictions import Prediction
@@ -42,7 +40,6 @@ from egoloc.data.ego4d.renderings import load_renderings
 from egoloc.data.ego4d.vq2d import VQ2DFile, VQ2DQuery, load_vq2d
 from egoloc.data.ego4d.vq3d import VQ3DFile, load_vq3d
 from egoloc.data.frames import FrameSource
-from egoloc.data.images import scaled_box
 from egoloc.data.manifest import Manifest
 from egoloc.errors import EgolocError, InputError
 from egoloc.geometry.camera import Camera
@@ -54,7 +51,7 @@ from egoloc.geometry.sfm.record import ClipPoses
 from egoloc.retrieval.peaks import ORACLES, PeakConfig
 from egoloc.retrieval.redetect import box_scorer
 from egoloc.retrieval.result import QueryResponse, select_responses
-from egoloc.retrieval.scoring import ScoringConfig, score_clip
+from egoloc.retrieval.scoring import ScoringConfig, prepare_query, score_clip
 from egoloc.stages.camera import frames_camera
 from egoloc.stages.consensus import ClipDecision, decide
 from egoloc.stages.localize import localize, query_depth
@@ -267,7 +264,9 @@ def run_clip(
         if config.decides_by_clip:
             with steps("decision"):
                 decisions = {
-                    q2.key: _decide(dataset, clip_uid, q2, responses[q2.key], poses, models, config)
+                    q2.key: decide_query(
+                        dataset, clip_uid, q2, responses[q2.key], poses, models, config
+                    )
                     for q2 in queries
                 }
                 responses = {key: d.response for key, d in decisions.items()}
@@ -327,7 +326,7 @@ def clip_poses(
     return pose_clip(frames, renderings, Path(work_dir) / clip_uid / "sfm", config, camera)
 
 
-def _decide(
+def decide_query(
     dataset: Dataset,
     clip_uid: str,
     query: VQ2DQuery,
@@ -337,18 +336,18 @@ def _decide(
     config: PipelineConfig,
 ) -> ClipDecision:
     """The clip-level decision of one query of the dataset: its candidates lifted with the
-    localisation's depth source, its visual crop (a frame of the clip) to recognise them."""
+    localisation's depth source, its visual crop (a frame of the clip) to recognise them
+    (and, with ``consensus.redetect``, the head to score re-detected boxes)."""
     read = functools.partial(dataset.frames.read, clip_uid)
     truth = functools.partial(true_depth_context, dataset.manifest, clip_uid, query)
     depth, reader = query_depth(config.localization, poses, read, models.depth, truth)
     vc = query.visual_crop
     scorer = None
     if config.consensus.redetect:
-        image = read(vc.frame_number)
-        h, w = image.shape[:2]
-        crop = models.retrieval.prepare_crop(image, scaled_box(vc, w, h))
-        scale = np.array([w / vc.original_width, h / vc.original_height] * 2)
-        scorer = box_scorer(models.retrieval, crop, read, scale)
+        # the visual crop as the scoring pass prepared it (none when it cannot be searched)
+        prepared = prepare_query(models.retrieval, dataset.frames, query)
+        if prepared.crop is not None:
+            scorer = box_scorer(models.retrieval, prepared.crop, read, prepared.scale)
     return decide(
         response,
         poses,

@@ -203,7 +203,7 @@ def check_depth_map(depth: np.ndarray, image: np.ndarray | None, source: str) ->
     return depth
 
 
-def _point_depths(clip_poses: ClipPosesLike, frame_number: int) -> tuple[np.ndarray, np.ndarray]:
+def point_depths(clip_poses: ClipPosesLike, frame_number: int) -> tuple[np.ndarray, np.ndarray]:
     """Pixels (M, 2) and camera z-depths (M,) of the sparse points observed in a frame
     (empty when the frame has no pose)."""
     T_world_cam = clip_poses.pose(frame_number)
@@ -273,7 +273,7 @@ class SfMPointsDepth:
     ) -> DepthEstimate | None:
         """See :class:`DepthSource`; ``image`` only gives the frame's size, if given."""
         box = shrink_box(box_xyxy, self.shrink)
-        pixels, z = _point_depths(self.clip_poses, frame_number)
+        pixels, z = point_depths(self.clip_poses, frame_number)
         if len(z) == 0:
             return None
         camera = self.clip_poses.camera
@@ -447,7 +447,7 @@ def estimate_scale(
         raise ValueError(f"estimate_scale needs a source with depth_map, got {depth_source!r}")
     ratios: list[np.ndarray] = []
     for frame_number, image in tqdm(frames, desc="depth scale", unit="frame", leave=False):
-        pixels, z = _point_depths(clip_poses, frame_number)
+        pixels, z = point_depths(clip_poses, frame_number)
         if len(z) == 0:
             continue
         depth = depth_source.depth_map(frame_number, image)

@@ -62,7 +62,7 @@ class SelectedFrame(NamedTuple):
     score: float
 
 
-def _box4(values: Iterable[float]) -> tuple[float, float, float, float]:
+def box4(values: Iterable[float]) -> tuple[float, float, float, float]:
     """Four numbers ``x1, y1, x2, y2`` as floats."""
     x1, y1, x2, y2 = (float(v) for v in values)
     return x1, y1, x2, y2
@@ -218,7 +218,7 @@ class QueryResponse:
         selected = [
             SelectedFrame(
                 int(self.frames[i]),
-                _box4(boxes[i]),
+                box4(boxes[i]),
                 float(self.scores[i]),
             )
             for i in picked[has_box]
@@ -281,7 +281,7 @@ class QueryResponse:
             selected.append(
                 SelectedFrame(
                     need(s, "frame", int, "a frame number", at),
-                    _box4(box),
+                    box4(box),
                     float(need(s, "score", (int, float), "a score", at)),
                 )
             )

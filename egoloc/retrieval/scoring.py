@@ -117,7 +117,7 @@ def _as_list(batch: list) -> list:
 
 
 @dataclass
-class _Query:
+class PreparedQuery:
     """A query being scored: its record, its prepared crop (``None``: it cannot be searched,
     ``note`` says why) and ``scale (4,)``: frame-file pixels per original pixel (x, y, x, y)."""
 
@@ -127,9 +127,9 @@ class _Query:
     scale: np.ndarray | None = None
 
 
-def _prepare_query(
+def prepare_query(
     model: RetrievalModel, source: FrameSource, query: VQ2DQuery, photo: np.ndarray | None = None
-) -> _Query:
+) -> PreparedQuery:
     """Read and check a query's visual crop; a query that cannot be searched gets a note.
 
     The crop box is in original pixels (``original_width x original_height``); the frame file
@@ -137,7 +137,7 @@ def _prepare_query(
     RGB ``(h, w, 3)`` uint8 image of the object, already cropped to it) the visual crop is that
     whole image instead, and boxes stay in frame-file pixels."""
     if query.query_frame <= 0:
-        return _Query(query, note="query frame 0: the search window [0, 0) is empty")
+        return PreparedQuery(query, note="query frame 0: the search window [0, 0) is empty")
     vc = query.visual_crop
     if photo is not None:
         image, where = photo, "the query photo"
@@ -147,12 +147,12 @@ def _prepare_query(
         try:
             image = source.read(query.key.clip_uid, vc.frame_number)
         except InputError as e:
-            return _Query(query, note=f"visual crop frame unavailable: {e}")
+            return PreparedQuery(query, note=f"visual crop frame unavailable: {e}")
         where = f"frame {vc.frame_number}"
         h, w = image.shape[:2]
         x1, y1, x2, y2 = box = scaled_box(vc, w, h)
     if min(x2, w) - max(x1, 0) < 1 or min(y2, h) - max(y1, 0) < 1:
-        return _Query(
+        return PreparedQuery(
             query,
             note=f"blank visual crop: box {vc.xyxy.round(1).tolist()} has no area inside {where}",
         )
@@ -160,15 +160,15 @@ def _prepare_query(
         int(max(y1, 0)) : int(np.ceil(min(y2, h))), int(max(x1, 0)) : int(np.ceil(min(x2, w)))
     ]
     if int(inside.max()) == int(inside.min()):
-        return _Query(query, note=f"blank visual crop: uniform pixels in {where}")
+        return PreparedQuery(query, note=f"blank visual crop: uniform pixels in {where}")
     try:
         crop = model.prepare_crop(image, box)
     except InputError as e:
-        return _Query(query, note=f"visual crop refused: {e}")
+        return PreparedQuery(query, note=f"visual crop refused: {e}")
     if photo is not None:
-        return _Query(query, crop=crop, scale=np.ones(4))
+        return PreparedQuery(query, crop=crop, scale=np.ones(4))
     scale = np.array([w / vc.original_width, h / vc.original_height] * 2)
-    return _Query(query, crop=crop, scale=scale)
+    return PreparedQuery(query, crop=crop, scale=scale)
 
 
 def _cache_key(
@@ -260,7 +260,7 @@ def score_clip(
         model.to(device)
     model.eval()
     photos = dict(crops or {})
-    prepared = [_prepare_query(model, source, q, photos.get(q.key)) for q in queries]
+    prepared = [prepare_query(model, source, q, photos.get(q.key)) for q in queries]
     for p in prepared:
         if p.note:
             log.warning("%s: %s", p.query.key, p.note)
@@ -380,7 +380,7 @@ def _score_batch(
         boxes[rows, col, :n] = frame_boxes[idx].float().cpu().numpy()
 
 
-def _empty(p: _Query) -> QueryResponse:
+def _empty(p: PreparedQuery) -> QueryResponse:
     k = p.query.key
     return QueryResponse(
         k.clip_uid,
@@ -395,7 +395,7 @@ def _empty(p: _Query) -> QueryResponse:
 
 
 def _response(
-    p: _Query, frames: np.ndarray, scores: np.ndarray, boxes: np.ndarray, skipped: np.ndarray
+    p: PreparedQuery, frames: np.ndarray, scores: np.ndarray, boxes: np.ndarray, skipped: np.ndarray
 ) -> QueryResponse:
     """The response of a searched query from its row of the clip's ``(N, C)`` candidate
     scores and ``(N, C, 4)`` boxes (frame-file pixels, returned in original pixels; the first

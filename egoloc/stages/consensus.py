@@ -38,11 +38,11 @@ from egoloc.geometry.consensus import (
     find_hypotheses,
     last_run,
 )
-from egoloc.geometry.depth import DepthSource
+from egoloc.geometry.depth import DepthSource, point_depths
 from egoloc.geometry.localize import backproject, box_center
 from egoloc.geometry.pose import invert_pose, transform_points
 from egoloc.geometry.sfm.record import ClipPoses
-from egoloc.retrieval.result import QueryResponse, SelectedFrame
+from egoloc.retrieval.result import QueryResponse, SelectedFrame, box4
 
 log = logging.getLogger("egoloc.consensus")
 
@@ -177,14 +177,9 @@ def scene_units_per_metre(poses: ClipPoses, frames: int = 30) -> float:
     of the sparse points seen from up to ``frames`` posed frames, taken as
     :data:`TYPICAL_DEPTH_M` (1 when there is no point)."""
     posed = poses.frame_numbers[poses.posed]
-    depths = []
-    for f in posed[np.linspace(0, posed.size - 1, min(frames, posed.size)).astype(int)]:
-        T = poses.pose(int(f))
-        _, ids = poses.observations(int(f))
-        if T is None or len(ids) == 0:
-            continue
-        pts = poses.points3d[np.asarray(ids, dtype=np.int64)]
-        depths.append(transform_points(invert_pose(T), pts)[:, 2])
+    picked = posed[np.linspace(0, posed.size - 1, min(frames, posed.size)).astype(int)]
+    depths = [point_depths(poses, int(f))[1] for f in picked]
+    depths = [z for z in depths if z.size]
     if not depths:
         return 1.0
     z = np.concatenate(depths)
@@ -331,7 +326,7 @@ def _redetect(
     if tries:
         for frame, box, score in zip(tries, boxes, score_boxes(tries, boxes), strict=True):
             if score >= config.redetect_min_score:
-                found[frame] = SelectedFrame(frame, _box4(box), float(score))
+                found[frame] = SelectedFrame(frame, box4(box), float(score))
     if not found:
         return response
     merged = {s.frame: s for s in response.selected} | found
@@ -343,11 +338,6 @@ def _redetect(
     boxes_arr[idx] = [s.box for s in selected]
     log.debug("%s: re-detection added %d frames", response.query_id, len(found))
     return dataclasses.replace(response, selected=selected, scores=scores, boxes=boxes_arr)
-
-
-def _box4(box: np.ndarray) -> tuple[float, float, float, float]:
-    x1, y1, x2, y2 = (float(v) for v in box)
-    return x1, y1, x2, y2
 
 
 def _at_crop_place(
@@ -363,7 +353,7 @@ def _at_crop_place(
     hypothesis, boxes = place
     run = set(last_run(hypothesis.frames, config.max_gap).tolist())
     selected = [
-        SelectedFrame(frame, _box4(boxes[frame]), float(score))
+        SelectedFrame(frame, box4(boxes[frame]), float(score))
         for frame, score in zip(
             hypothesis.frames.tolist(), hypothesis.frame_scores.tolist(), strict=True
         )
@@ -454,7 +444,7 @@ def decide(
         here = members[lifted.frames[members] == frame]
         best = here[np.argmax(lifted.scores[here])]
         selected.append(
-            SelectedFrame(int(frame), _box4(lifted.boxes[best]), float(lifted.scores[best]))
+            SelectedFrame(int(frame), box4(lifted.boxes[best]), float(lifted.scores[best]))
         )
     out = dataclasses.replace(response, selected=selected, strategy="consensus")
     if config.redetect and score_boxes is not None:
