@@ -10,18 +10,19 @@
    encoding) and are read by what each command reads, in this process: ``egoloc evaluate``
    (its ``main``, exit code and stderr), ``infer.py``'s loading (``Manifest.load`` and
    ``Dataset.from_manifest``, as its ``main`` calls them), ``train.py``'s data loading
-   (``VQ2DDataModule.setup("fit")``) and ``egoloc locate``'s inputs (the intrinsics file, the
-   query photo, ``--query-box``, ``--at``). An outcome is a *clear error* (one line naming a
+   (``VQ2DDataModule.setup("fit")``), ``egoloc prepare-ego4d``'s annotation and side files
+   (its ``prepare``) and ``egoloc locate``'s inputs (the intrinsics file, the query photo,
+   ``--query-box``, ``--at``). An outcome is a *clear error* (one line naming a
    file of the input), *accepted* (``mutations_skipped``: the reader skipped and counted the
    damaged record, or the field is one it does not read) or a *traceback* (any other
    exception, or an error that names no file: a bug).
 2. **Cache damages.** The caches of a finished ``infer.py`` run (``poses.json``/``poses.npz``,
-   the SfM step log, ``vq2d_scores.npz``, the shard file), entries of a disk feature cache
-   and an exported model are truncated, emptied or get flipped bytes; each is then read the
-   way its stage reads it. *Detected*: the reader refuses it naming the file, or reports a
-   cache miss (the stage recomputes); a damage that leaves the content read back identical
-   (a flipped bit in a zip timestamp) counts as detected too. Anything else is a failure:
-   read as valid, or a traceback.
+   the SfM step log and COLMAP database, ``vq2d_scores.npz``, the shard file), entries of a
+   disk feature cache and an exported model are truncated, emptied or get flipped bytes; each
+   is then read the way its stage reads it. *Detected*: the reader refuses it naming the
+   file, or reports a cache miss (the stage recomputes); a damage that leaves the content
+   read back identical (a flipped bit in a zip timestamp) counts as detected too. Anything
+   else is a failure: read as valid, or a traceback.
 3. **Kills.** ``infer.py`` (world making, poses, scoring, localisation, report),
    ``infer.py --merge true`` and ``egoloc locate`` run in a subprocess and get SIGKILL at a
    moment drawn evenly over an uninterrupted run's duration, then run again to the end. A
@@ -48,6 +49,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import functools
+import hashlib
 import io
 import json
 import logging
@@ -386,6 +388,21 @@ def _train_inputs(root: Path) -> None:
     VQ2DDataModule(train=[str(root)], val=[str(root)]).setup("fit")
 
 
+def _prepare_inputs(root: Path) -> None:
+    """``egoloc prepare-ego4d --split val`` with the fixtures as its annotation and side files
+    (``--vq2d``, ``--vq3d``, ``--mapping``, ``--intrinsics``); the download has no videos, so
+    each clip is reported as failed, after every file has been read."""
+    from egoloc.prepare.command import PrepareOptions, prepare
+
+    options = PrepareOptions(
+        ego4d=root, split="val", out=root / "prepared", progress=False,
+        vq2d=root / "vq_val_vq3d.json", vq3d=root / "vq3d_val.json",
+        mapping=root / "mapping_vq2d_to_vq3d_queries_annotations_val.json",
+        intrinsics=root / "scan_to_intrinsics_egoloc.json", renderings=root / "renderings",
+    )  # fmt: skip
+    prepare(options)
+
+
 def _locate_inputs(folder: Path) -> None:
     """``egoloc locate``'s readers of ``--at``, ``--query-box`` (the two lines of
     ``args.txt``), ``--query`` (``photo.png``) and ``--intrinsics`` (``intrinsics.json``)."""
@@ -422,6 +439,8 @@ def mutation_targets(fixtures: Path, world: Path, locate_dir: Path) -> list[dict
                 for n in world_files]  # fmt: skip
     targets += [{"name": "train", "folder": world, "file": n, "read": _train_inputs}
                 for n in ("manifest.json", "vq2d.json")]  # fmt: skip
+    targets += [{"name": "prepare", "folder": f, "file": n, "read": _prepare_inputs}
+                for n in fixture_files if n.endswith(".json") and n != "manifest.json"]  # fmt: skip
     # the options --at and --query-box are named by their flags
     targets += [{"name": "locate", "folder": locate_dir, "file": n, "read": _locate_inputs,
                  "names": ["--at", "--query-box"] if n == "args.txt" else []}
@@ -583,6 +602,12 @@ def cache_targets(run_out: Path, work: Path) -> list[dict[str, Any]]:
         state = StepLog(d, key).state
         return None if state == {"key": key, "done": {}} else state  # afresh: recomputed
 
+    def database(d: Path) -> Any:
+        from egoloc.geometry.sfm.database import database_intact
+
+        path = d / "database.db"
+        return hashlib.sha1(path.read_bytes()).hexdigest() if database_intact(path) else None
+
     def merged(d: Path) -> Any:
         predictions, clips, missing = merge_shards(d, 1)
         return None if missing else (predictions, clips)
@@ -592,6 +617,8 @@ def cache_targets(run_out: Path, work: Path) -> list[dict[str, Any]]:
         {"name": "poses", "folder": sfm, "file": "poses.npz", "read": poses},
         {"name": "sfm-steps", "folder": sfm / "sfm", "file": "state.json", "read": steps,
          "only": ["state.json"]},
+        {"name": "sfm-database", "folder": sfm / "sfm", "file": "database.db", "read": database,
+         "only": ["database.db", "database.db.seal"]},
         {"name": "scores", "folder": clip, "file": "vq2d_scores.npz",
          "read": lambda d: _load_cache(d / "vq2d_scores.npz", key, arrays),
          "only": ["vq2d_scores.npz"]},

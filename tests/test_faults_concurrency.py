@@ -68,6 +68,21 @@ def test_a_second_locate_into_a_folder_in_use_is_one_line(tmp_path, capsys):
     assert sorted(p.name for p in out.iterdir()) == [".egoloc.lock"]  # nothing else written
 
 
+def test_locate_called_from_python_holds_its_folder(tmp_path):
+    """The lock is ``locate()``'s own, not only the command line's."""
+    from egoloc.locate.run import locate
+
+    out = tmp_path / "out"
+    proc = _holder(out)
+    try:
+        with pytest.raises(InputError, match="no other run is writing into"):
+            locate(tmp_path / "v.mp4", tmp_path / "p.png", out)
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    assert sorted(p.name for p in out.iterdir()) == [".egoloc.lock"]
+
+
 def test_shards_started_together_make_the_embedded_world_once(tmp_path, monkeypatch):
     """Two shards of one job reach the world at once: one makes it, the other waits and
     reuses it (they used to make it both, the second swapping the folder under the first)."""

@@ -37,6 +37,7 @@ from egoloc.geometry.sfm.database import (
     image_size,
     link_images,
     open_database,
+    writing_database,
 )
 from egoloc.geometry.sfm.features import extract_features
 from egoloc.geometry.sfm.localization import Localization, localize_images
@@ -251,16 +252,17 @@ def register(
     with open_database(db_path) as db:
         have = {im.name for im in db.read_all_images() if db.exists_keypoints(im.image_id)}
     todo = [n for n in names if n not in have]
-    if todo:
-        extract_features(
-            db_path,
-            work_dir / "images",
-            todo,
-            camera,
-            conf,
-            prior_focal=renderings.camera is not None,
-        )
-    match_to_keyframes(db_path, names, poses, conf)
+    with writing_database(db_path):
+        if todo:
+            extract_features(
+                db_path,
+                work_dir / "images",
+                todo,
+                camera,
+                conf,
+                prior_focal=renderings.camera is not None,
+            )
+        match_to_keyframes(db_path, names, poses, conf)
     ids = image_ids_by_name(db_path)
     frames = {fn: image_id for fn, (image_id, _) in frame_images(db_path).items()}
     by_id = {ids[n]: n for n in names}

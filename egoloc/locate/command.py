@@ -24,7 +24,6 @@ from egoloc.locate.inputs import parse_box, parse_time
 from egoloc.locate.run import locate
 from egoloc.pipeline import PipelineConfig
 from egoloc.utils.argv import underscored
-from egoloc.utils.io import folder_lock
 
 PROG = "egoloc locate"
 USAGE = f"{PROG} --video VIDEO --query PHOTO [--config YAML] [options]"
@@ -85,16 +84,15 @@ def main(
         pipeline=pipeline,
     )
     out_dir = Path(out) if out else Path(f"locate-{Path(video).stem}")
-    with folder_lock(out_dir, "egoloc locate", wait=False):  # one run writes a folder
-        return locate(
-            video,
-            query,
-            out_dir,
-            config,
-            query_box=None if query_box is None else parse_box(query_box),
-            at_seconds=None if at is None else parse_time(at),
-            at_frame=at_frame,
-        )
+    return locate(
+        video,
+        query,
+        out_dir,
+        config,
+        query_box=None if query_box is None else parse_box(query_box),
+        at_seconds=None if at is None else parse_time(at),
+        at_frame=at_frame,
+    )
 
 
 def cli(argv: Sequence[str]) -> int:

@@ -83,7 +83,7 @@ from egoloc.stages.depth import make_depth_source
 from egoloc.stages.localize import localize, query_depth
 from egoloc.stages.models import Models, load_depth_network, load_models
 from egoloc.stages.steps import Steps
-from egoloc.utils.io import write_json
+from egoloc.utils.io import folder_lock, write_json
 from egoloc.vq3d import LocalizationConfig, QueryLocation
 
 if TYPE_CHECKING:
@@ -356,6 +356,8 @@ def locate(
 
     Raises:
         LocateError: input that cannot give an answer (its exit codes: :mod:`egoloc.locate.answer`).
+        InputError: another run is writing into ``out_dir`` (one run holds a folder:
+            :func:`~egoloc.utils.io.folder_lock`).
     """
     config = config or LocateConfig()
     video, out_dir = Path(video), Path(out_dir)
@@ -369,7 +371,21 @@ def locate(
         )
     if config.rerun:  # told before the long work
         _check_recording(config.rerun)
-    photo = load_query_photo(query_image, query_box)
+    with folder_lock(out_dir, "egoloc locate", wait=False):  # one run writes a folder
+        photo = load_query_photo(query_image, query_box)
+        return _locate(video, photo, out_dir, config, (at_seconds, at_frame), model)
+
+
+def _locate(
+    video: Path,
+    photo: np.ndarray,
+    out_dir: Path,
+    config: LocateConfig,
+    at: tuple[float | None, int | None],
+    model: tuple[RetrievalModel, ModelInfo] | None,
+) -> LocateAnswer:
+    """:func:`locate`'s work once it holds ``out_dir``; ``at``: ``(at_seconds, at_frame)``."""
+    at_seconds, at_frame = at
     steps = Steps(STEPS, log)
     with steps("decode"):
         clip = decode_clip(video, out_dir, config)

@@ -14,11 +14,13 @@ from egoloc.geometry.camera import Camera
 from egoloc.geometry.pose import look_at, rotation_angle_deg
 from egoloc.geometry.sfm.config import SfMConfig
 from egoloc.geometry.sfm.database import (
+    database_intact,
     database_readable,
     frame_image_ids,
     frame_items,
     link_images,
     open_database,
+    writing_database,
 )
 from egoloc.geometry.sfm.features import initial_camera
 from egoloc.geometry.sfm.localization import (
@@ -254,6 +256,28 @@ def test_database_readable(tmp_path) -> None:
     garbage.write_bytes(b"SQLite format 3\x00" + bytes(range(256)) * 8)
     assert not database_readable(garbage)
     assert not database_readable(tmp_path / "missing.db")
+
+
+def test_a_database_changed_at_rest_is_not_intact(tmp_path) -> None:
+    """A flipped bit inside a keypoint blob passes SQLite's check; the seal sees it."""
+    with writing_database(tmp_path / "database.db"):
+        path, a, *_ = _database(tmp_path)
+    assert database_intact(path)
+    with open_database(path) as db:
+        keypoints = np.asarray(db.read_keypoints(a)).astype(np.float32)
+    data = bytearray(path.read_bytes())
+    at = bytes(data).find(keypoints[:, :2].tobytes()[8:16])  # the third keypoint's x and y
+    assert at > 0
+    data[at + 2] ^= 0x10
+    path.write_bytes(bytes(data))
+    assert database_readable(path) and not database_intact(path)
+    seal = tmp_path / "database.db.seal"
+    seal.write_text("writing\n")  # killed while written: SQLite's journal keeps it consistent
+    assert database_intact(path)
+    seal.unlink()  # no seal: not written by this project, or the seal is lost
+    assert not database_intact(path)
+    seal.write_bytes(b"\xff\xfe")
+    assert not database_intact(path)
 
 
 def test_step_log_resumes_and_restarts(tmp_path) -> None:

@@ -5,6 +5,7 @@ cannot register, per-clip failures, caching and resuming after an interrupted ru
 from __future__ import annotations
 
 import json
+import logging
 import shutil
 
 import cv2
@@ -183,7 +184,7 @@ def test_a_clip_that_does_not_reconstruct_is_a_clean_failure(clip, tmp_path) -> 
     assert "missing.jpg" in poses.failure and not poses.posed.any()
 
 
-def test_a_corrupt_database_is_rebuilt_on_rerun(clip, tmp_path) -> None:
+def test_a_corrupt_database_is_rebuilt_on_rerun(clip, tmp_path, caplog) -> None:
     frames, _, camera, _ = clip
     first = reconstruct(frames[:25], tmp_path, CONF, camera)
     assert first.posed.mean() >= 0.9
@@ -191,6 +192,18 @@ def test_a_corrupt_database_is_rebuilt_on_rerun(clip, tmp_path) -> None:
     (tmp_path / "database.db").write_bytes(b"SQLite format 3\x00" + b"\xff" * 4096)
     again = reconstruct(frames[:25], tmp_path, CONF, camera)
     assert database_readable(tmp_path / "database.db") and again.posed.mean() >= 0.9
+    # a flipped bit that SQLite's check does not see: the seal does, and the rerun rebuilds it
+    data = bytearray((tmp_path / "database.db").read_bytes())
+    data[len(data) // 2] ^= 0x01
+    (tmp_path / "database.db").write_bytes(bytes(data))
+    with caplog.at_level(logging.WARNING, logger="egoloc.sfm"):
+        rebuilt = reconstruct(frames[:25], tmp_path, CONF, camera)
+    assert "damaged database, rebuilding it" in caplog.text
+    np.testing.assert_array_equal(rebuilt.posed, again.posed)
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="egoloc.sfm"):  # intact: nothing rebuilt
+        reconstruct(frames[:25], tmp_path, CONF, camera)
+    assert "rebuilding" not in caplog.text
     # an interruption during matching: the matches are dropped, matching and mapping redone
     state = json.loads((tmp_path / "state.json").read_text())
     del state["done"]["matching"]

@@ -1,11 +1,20 @@
 """The clip's COLMAP database and the image folder it indexes: frames linked in under names
 that carry their frame numbers (``frames/000123.jpg``), opening and checking the database,
 looking images up in it, and COLMAP's own log while a step runs.
+
+The database's seal (``database.db.seal``, :func:`writing_database`) tells damage at rest
+from an interrupted write: while a step writes the database the seal says so, and once it is
+written the seal holds the file's SHA-1 (a digest against damage, not tampering, chosen for
+speed: a full clip's database is gigabytes). A write killed midway is SQLite's to keep
+consistent (its journal rolls it back on the next open); a database changed while its seal
+says it was at rest (a bad disk, a copy cut short) is damaged and rebuilt
+(:func:`database_intact`).
 """
 
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import logging
 import os
 import re
@@ -18,6 +27,7 @@ import cv2
 import pycolmap
 
 from egoloc.errors import InputError
+from egoloc.utils.io import atomic_write
 
 log = logging.getLogger("egoloc.sfm")
 
@@ -61,6 +71,55 @@ def database_readable(path: Path) -> bool:
     except sqlite3.DatabaseError:
         return False
     return {"cameras", "images", "keypoints", "descriptors", "matches"} <= tables
+
+
+SEAL_SUFFIX = ".seal"
+_WRITING = "writing"
+
+
+def _seal_path(path: Path) -> Path:
+    return path.with_name(path.name + SEAL_SUFFIX)
+
+
+def _digest(path: Path) -> str:
+    digest = hashlib.sha1()
+    with open(path, "rb") as f:
+        while block := f.read(1 << 22):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _write_seal(path: Path, text: str) -> None:
+    with atomic_write(_seal_path(path)) as f:
+        f.write(text + "\n")
+
+
+@contextlib.contextmanager
+def writing_database(path: Path) -> Iterator[None]:
+    """Around every write to the database at ``path``: its seal says it is being written,
+    then, once the block ended without an error, holds the digest of what was written."""
+    _write_seal(path, _WRITING)
+    yield
+    _write_seal(path, _digest(path))
+
+
+def database_intact(path: Path) -> bool:
+    """Whether the database at ``path`` is readable (:func:`database_readable`) and, when its
+    seal says it was at rest, still holds what was written; a database without a seal (one
+    this module did not write) is not."""
+    if not database_readable(path):
+        return False
+    try:
+        seal = _seal_path(path).read_text().strip()
+    except (OSError, UnicodeDecodeError):
+        return False
+    return seal == _WRITING or seal == _digest(path)
+
+
+def remove_database(path: Path) -> None:
+    """Remove the database at ``path`` with its seal and SQLite's side files."""
+    for suffix in ("", "-journal", "-wal", "-shm", SEAL_SUFFIX):
+        Path(str(path) + suffix).unlink(missing_ok=True)
 
 
 def image_ids_by_name(db_path: Path) -> dict[str, int]:

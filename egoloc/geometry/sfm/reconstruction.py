@@ -26,7 +26,8 @@ Resuming: ``work_dir/state.json`` (:class:`~egoloc.geometry.sfm.steps.StepLog`) 
 step done with the hash of the settings it used. Other frames, intrinsics or feature settings
 rebuild the folder; other matching or mapping settings redo matching and mapping; a step not
 recorded (an interrupted run) is redone from its start, and a database that SQLite cannot read
-is rebuilt. Localisation is recomputed on every call (it takes seconds).
+or that changed at rest (its seal, :func:`~egoloc.geometry.sfm.database.writing_database`) is
+rebuilt. Localisation is recomputed on every call (it takes seconds).
 """
 
 from __future__ import annotations
@@ -45,12 +46,14 @@ from egoloc.errors import InputError
 from egoloc.geometry.camera import Camera
 from egoloc.geometry.sfm.config import SfMConfig, SfMFailure
 from egoloc.geometry.sfm.database import (
-    database_readable,
+    database_intact,
     frame_image_ids,
     frame_items,
     image_size,
     link_images,
     open_database,
+    remove_database,
+    writing_database,
 )
 from egoloc.geometry.sfm.features import extract_features, initial_camera
 from egoloc.geometry.sfm.localization import localize_unregistered
@@ -68,16 +71,14 @@ def _prepare_database(steps: StepLog, db_path: Path, mapping_key: str) -> None:
     not complete or SQLite cannot read it, its matches when matching was not completed with
     the current settings (matching and mapping are redone together, so a model never depends
     on the pairs that localisation or registration matched later)."""
-    if db_path.exists() and (not steps.done("features") or not database_readable(db_path)):
-        log.warning("%s: incomplete or unreadable database, rebuilding it", db_path)
-        db_path.unlink()
-        for suffix in ("-journal", "-wal", "-shm"):
-            Path(str(db_path) + suffix).unlink(missing_ok=True)
+    if db_path.exists() and (not steps.done("features") or not database_intact(db_path)):
+        log.warning("%s: incomplete, unreadable or damaged database, rebuilding it", db_path)
+        remove_database(db_path)
         steps.forget("features", "matching", "mapping")
     elif db_path.exists() and not (
         steps.done("matching", mapping_key) and steps.done("mapping", mapping_key)
     ):
-        with open_database(db_path) as db:
+        with writing_database(db_path), open_database(db_path) as db:
             db.clear_matches()
             db.clear_two_view_geometries()
         steps.forget("matching", "mapping")
@@ -133,19 +134,21 @@ def reconstruct(
                 f"frames of {camera.width}x{camera.height} pixels (the intrinsics' size)",
                 f"{width}x{height}",
             )
-        extract_features(
-            db_path,
-            image_dir,
-            names,
-            initial_camera(conf, width, height) if camera is None else camera,
-            conf,
-            camera is not None,
-        )
+        with writing_database(db_path):
+            extract_features(
+                db_path,
+                image_dir,
+                names,
+                initial_camera(conf, width, height) if camera is None else camera,
+                conf,
+                camera is not None,
+            )
         steps.mark("features", time.perf_counter() - t)
     timings["features"] = steps.seconds("features")
     if not steps.done("matching", mapping_key):
         t = time.perf_counter()
-        match_sequential(db_path, conf)
+        with writing_database(db_path):
+            match_sequential(db_path, conf)
         steps.mark("matching", time.perf_counter() - t, mapping_key)
     timings["matching"] = steps.seconds("matching")
     if not steps.done("mapping", mapping_key):
@@ -187,7 +190,8 @@ def reconstruct(
     }
     if conf.localize:
         t = time.perf_counter()
-        poses, report["localization"] = localize_unregistered(poses, db_path, conf)
+        with writing_database(db_path):  # its matches to the map are kept for a rerun
+            poses, report["localization"] = localize_unregistered(poses, db_path, conf)
         timings["localization"] = time.perf_counter() - t
     return dataclasses.replace(
         poses, timings=timings, report=report, settings_hash=settings_hash(key, mapping_key)
