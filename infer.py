@@ -27,6 +27,7 @@ from typing import Any
 from tqdm.auto import tqdm
 
 from egoloc.cli import setup_logging
+from egoloc.data.annotations import load_annotations
 from egoloc.data.ego4d.predictions import Prediction, fill_vq3d_template
 from egoloc.data.ego4d.records import QueryKey
 from egoloc.data.manifest import Manifest
@@ -138,11 +139,12 @@ def main(
     if data is None:
         data = default_world(out, world_seed)
     manifest = Manifest.load(data)
+    annotations = load_annotations(manifest, vq3d)
     if validate and not merge:
-        checks = validate_dataset(manifest, vq3d)
+        checks = validate_dataset(manifest, annotations=annotations)
         log.log(logging.INFO if checks.ok else logging.ERROR, "dataset checks:\n%s", checks.table())
         checks.refuse("infer.py (--validate false runs it anyway)")
-    dataset = Dataset.from_manifest(manifest, vq3d)
+    dataset = Dataset.from_manifest(manifest, vq3d, annotations)
     settings = {"pipeline": config_to_json(pipeline), "model": str(model), "vq3d": str(vq3d)}
     if not merge:
         results, predictions = _infer_shard(

@@ -33,13 +33,14 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from egoloc.data.annotations import Annotations, load_annotations
 from egoloc.data.ego4d.intrinsics import load_intrinsics
-from egoloc.data.ego4d.mapping import link_vq3d_to_vq2d, load_mapping
+from egoloc.data.ego4d.mapping import link_vq3d_to_vq2d
 from egoloc.data.ego4d.predictions import Prediction
 from egoloc.data.ego4d.records import QueryKey
 from egoloc.data.ego4d.renderings import load_renderings
-from egoloc.data.ego4d.vq2d import VQ2DFile, VQ2DQuery, load_vq2d
-from egoloc.data.ego4d.vq3d import VQ3DFile, load_vq3d
+from egoloc.data.ego4d.vq2d import VQ2DFile, VQ2DQuery
+from egoloc.data.ego4d.vq3d import VQ3DFile
 from egoloc.data.frames import FrameSource
 from egoloc.data.manifest import Manifest
 from egoloc.errors import EgolocError, InputError
@@ -125,24 +126,29 @@ class Dataset:
     manifest: Manifest | None = None
 
     @classmethod
-    def from_manifest(cls, manifest: Manifest, vq3d: str | Path | None = None) -> Dataset:
+    def from_manifest(
+        cls,
+        manifest: Manifest,
+        vq3d: str | Path | None = None,
+        annotations: Annotations | None = None,
+    ) -> Dataset:
         """Load a dataset described by a manifest.
 
         Args:
             manifest: the dataset.
             vq3d: the VQ3D file to answer (default: the manifest's annotations, else its
                 template).
+            annotations: its annotation files already loaded (default: loaded here, with
+                ``vq3d``).
         """
-        target = vq3d or manifest.vq3d or manifest.template
-        if target is None:
-            raise InputError(manifest.root / "manifest.json", "vq3d", "a VQ3D file or template")
-        if manifest.mapping is None:
-            raise InputError(
-                manifest.root / "manifest.json", "mapping", "the VQ2D-to-VQ3D mapping file"
-            )
-        vq2d = load_vq2d(manifest.vq2d)
-        vq3d_file = load_vq3d(target)
-        links = link_vq3d_to_vq2d(vq3d_file, vq2d, load_mapping(manifest.mapping))
+        source = manifest.root / "manifest.json"
+        files = annotations or load_annotations(manifest, vq3d)
+        if files.vq3d is None:
+            raise InputError(source, "vq3d", "a VQ3D file or template")
+        if files.mapping is None:
+            raise InputError(source, "mapping", "the VQ2D-to-VQ3D mapping file")
+        vq2d, vq3d_file = files.vq2d, files.vq3d
+        links = link_vq3d_to_vq2d(vq3d_file, vq2d, files.mapping)
         intrinsics: dict[str, dict[tuple[int, int], Camera]] = {}
         if manifest.intrinsics is not None:
             for scan, by_size in load_intrinsics(manifest.intrinsics).items():

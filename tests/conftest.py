@@ -52,3 +52,40 @@ def write_random_model() -> Callable[..., Path]:
         return path
 
     return write
+
+
+@pytest.fixture(scope="session")
+def exact_poses() -> Callable[..., Any]:
+    """``(T_world_cam, points, camera, observe=True, inliers=150) -> ClipPoses``: frames
+    ``0..N-1`` posed exactly (``T_world_cam`` ``(N, 4, 4)``, all by the mapper in model 0), the
+    sparse ``points`` ``(P, 3)`` and, when ``observe``, each point observed where it projects
+    into the image of every frame that sees it."""
+    import numpy as np
+
+    from egoloc.geometry.localize import to_camera_frame
+    from egoloc.geometry.sfm.record import ClipPoses
+
+    def make(
+        T_world_cam: Any, points: Any, camera: Any, observe: bool = True, inliers: int = 150
+    ) -> ClipPoses:
+        n = len(T_world_cam)
+        poses = ClipPoses.unposed(range(n), camera)
+        poses.T_world_cam[:] = T_world_cam
+        poses.source[:] = "mapper"
+        poses.num_inliers[:] = inliers
+        poses.model_id[:] = 0
+        poses.points3d, poses.point_model_id = points, np.zeros(len(points), np.int64)
+        if observe:
+            pixels, ids, offsets = [], [], [0]
+            for T in T_world_cam:
+                px = camera.project(to_camera_frame(points, T))
+                seen = np.flatnonzero(camera.in_image(px))
+                pixels.append(px[seen])
+                ids.append(seen)
+                offsets.append(offsets[-1] + seen.size)
+            poses.obs_offsets = np.array(offsets)
+            poses.obs_pixels = np.concatenate(pixels)
+            poses.obs_point_ids = np.concatenate(ids)
+        return poses
+
+    return make

@@ -256,13 +256,12 @@ def test_static_video_cannot_be_reconstructed(tmp_path, photo):
 # ------------------------------------------------------------------------------ report
 
 
-def _scene(tmp_path):
+def _scene(tmp_path, exact_poses):
     """A hand-made clip: 12 frames of a camera sliding sideways past an object 3 m ahead, the
     decoded video, exact poses and sparse points, and the object's score signal."""
     from egoloc.data.video import decode_video
     from egoloc.geometry.localize import to_camera_frame
     from egoloc.geometry.pose import look_at
-    from egoloc.geometry.sfm.record import ClipPoses
     from egoloc.retrieval.result import QueryResponse
 
     n, camera = 12, Camera.pinhole(80.0, 80.0, 48.0, 32.0, 96, 64)
@@ -270,23 +269,8 @@ def _scene(tmp_path):
     clip = decode_video(video, tmp_path / "frames", progress=False)
     eyes = np.stack([np.linspace(0, 1.1, n), np.zeros(n), np.zeros(n)], 1)
     T = look_at(eyes, eyes + [0.0, 0.0, 1.0], np.array([0.0, -1.0, 0.0]))
-    rng = np.random.default_rng(0)
-    points = rng.uniform([-2, -1, 2], [3, 1, 5], (300, 3))
-    poses = ClipPoses.unposed(range(n), camera)
-    pixels, ids, offsets = [], [], [0]
-    for i in range(n):
-        px = camera.project(to_camera_frame(points, T[i]))
-        seen = np.flatnonzero(camera.in_image(px))
-        pixels.append(px[seen])
-        ids.append(seen)
-        offsets.append(offsets[-1] + seen.size)
-    poses.T_world_cam[:] = T
-    poses.source[:] = "mapper"
-    poses.num_inliers[:] = 150
-    poses.model_id[:] = 0
-    poses.points3d, poses.point_model_id = points, np.zeros(len(points), np.int64)
-    poses.obs_offsets = np.array(offsets)
-    poses.obs_pixels, poses.obs_point_ids = np.concatenate(pixels), np.concatenate(ids)
+    points = np.random.default_rng(0).uniform([-2, -1, 2], [3, 1, 5], (300, 3))
+    poses = exact_poses(T, points, camera)
     target = np.array([0.5, 0.2, 3.0])
     centres = camera.project(to_camera_frame(target, T[: n - 1]))
     boxes = np.concatenate([centres - 4, centres + 4], 1)
@@ -295,13 +279,13 @@ def _scene(tmp_path):
     return clip, poses, response, target
 
 
-def test_report_of_a_found_object(tmp_path):
+def test_report_of_a_found_object(tmp_path, exact_poses):
     from egoloc.locate.answer import ModelInfo, assemble_answer
     from egoloc.report.locate import write_report
     from egoloc.report.ply import MARKER_COLORS, read_ply
     from egoloc.vq3d import LocalizationConfig, localize_query
 
-    clip, poses, response, target = _scene(tmp_path)
+    clip, poses, response, target = _scene(tmp_path, exact_poses)
     config = LocateConfig()
     response = response.select(config.pipeline.peaks)
     location = localize_query(response, poses, None, LocalizationConfig(method="triangulate"))
@@ -335,12 +319,12 @@ def test_report_of_a_found_object(tmp_path):
     np.testing.assert_allclose(cloud[: len(poses.points3d)], poses.points3d, atol=1e-5)
 
 
-def test_report_of_an_object_not_found(tmp_path):
+def test_report_of_an_object_not_found(tmp_path, exact_poses):
     from egoloc.locate.answer import ModelInfo, assemble_answer
     from egoloc.report.locate import write_report
     from egoloc.retrieval.peaks import PeakConfig
 
-    clip, poses, response, _ = _scene(tmp_path)
+    clip, poses, response, _ = _scene(tmp_path, exact_poses)
     config = LocateConfig()
     response = response.select(PeakConfig(score_threshold=0.9))  # nothing scores that high
     info = ModelInfo(tmp_path / "m.pt", "ego4d", False)
@@ -355,13 +339,13 @@ def test_report_of_an_object_not_found(tmp_path):
     assert (tmp_path / "scene.ply").is_file() and (tmp_path / "map.png").is_file()
 
 
-def test_metric_scale_puts_the_answer_in_metres(tmp_path):
+def test_metric_scale_puts_the_answer_in_metres(tmp_path, exact_poses):
     from egoloc.locate.answer import ModelInfo, assemble_answer
     from egoloc.locate.run import load_depth, metric_scale
     from egoloc.models.depth_net import load_depth_model
     from egoloc.vq3d import LocalizationConfig, localize_query
 
-    clip, poses, response, target = _scene(tmp_path)
+    clip, poses, response, target = _scene(tmp_path, exact_poses)
     assert metric_scale(clip, poses, 11, None, 3)[0] is None
     # a random network predicts a depth of about 9.4 m everywhere: the scale is that over the
     # points' z-depths (2 to 5 units), whatever it means
@@ -381,7 +365,7 @@ def test_metric_scale_puts_the_answer_in_metres(tmp_path):
     assert e.value.exit_code == EXIT_BAD_INPUT
 
 
-def test_back_projection_with_the_network_uses_the_loaded_one(tmp_path, monkeypatch):
+def test_back_projection_with_the_network_uses_the_loaded_one(tmp_path, monkeypatch, exact_poses):
     """``depth: network`` back-projects with the network that was loaded (``--depth-model``),
     and without one the usual cache's file is named before any long step."""
     import dataclasses
@@ -396,7 +380,7 @@ def test_back_projection_with_the_network_uses_the_loaded_one(tmp_path, monkeypa
         def predict(self, image, input_size=None):
             return np.full(image.shape[:2], 3.0, np.float32)
 
-    clip, poses, response, target = _scene(tmp_path)
+    clip, poses, response, target = _scene(tmp_path, exact_poses)
     config = LocateConfig()
     network = LocalizationConfig(method="backproject", depth="network")
     net_config = dataclasses.replace(

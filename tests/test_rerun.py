@@ -40,27 +40,13 @@ def _images(seed: int = 0) -> list[np.ndarray]:
     return [rng.integers(0, 255, (64, 96, 3), dtype=np.uint8) for _ in range(N)]
 
 
-def _poses() -> ClipPoses:
+def _poses(exact_poses) -> ClipPoses:
     """A camera sliding 1.1 m sideways past points 2-5 m ahead, every frame posed exactly."""
     camera = Camera.pinhole(80.0, 80.0, 48.0, 32.0, 96, 64)
     eyes = np.stack([np.linspace(0, 1.1, N), np.zeros(N), np.zeros(N)], 1)
     T = look_at(eyes, eyes + [0.0, 0.0, 1.0], np.array([0.0, -1.0, 0.0]))
     points = np.random.default_rng(1).uniform([-2, -1, 2], [3, 1, 5], (200, 3))
-    poses = ClipPoses.unposed(range(N), camera)
-    pixels, ids, offsets = [], [], [0]
-    for i in range(N):
-        px = camera.project(to_camera_frame(points, T[i]))
-        seen = np.flatnonzero(camera.in_image(px))
-        pixels.append(px[seen])
-        ids.append(seen)
-        offsets.append(offsets[-1] + seen.size)
-    poses.T_world_cam[:] = T
-    poses.source[:] = "mapper"
-    poses.model_id[:] = 0
-    poses.points3d, poses.point_model_id = points, np.zeros(len(points), np.int64)
-    poses.obs_offsets = np.array(offsets)
-    poses.obs_pixels, poses.obs_point_ids = np.concatenate(pixels), np.concatenate(ids)
-    return poses
+    return exact_poses(T, points, camera, inliers=0)
 
 
 def _response(poses: ClipPoses) -> QueryResponse:
@@ -132,8 +118,8 @@ def _read_columns(
     return static, frames, texts, columns
 
 
-def test_a_posed_clip_is_recorded_with_its_scene_boxes_scores_and_answer(tmp_path):
-    images, poses = _images(), _poses()
+def test_a_posed_clip_is_recorded_with_its_scene_boxes_scores_and_answer(tmp_path, exact_poses):
+    images, poses = _images(), _poses(exact_poses)
     response = _response(poses)
     poses = poses.unpose(np.arange(N) == 3)  # one frame the mapper did not register
     selected = {s.frame for s in response.selected}
@@ -162,11 +148,11 @@ def test_a_posed_clip_is_recorded_with_its_scene_boxes_scores_and_answer(tmp_pat
     assert texts == []  # nothing missing
 
 
-def test_the_recorded_values_are_the_inputs_scaled_to_the_recorded_image(tmp_path):
+def test_the_recorded_values_are_the_inputs_scaled_to_the_recorded_image(tmp_path, exact_poses):
     """Frames wider than ``max_side`` are shrunk, and their pinhole and boxes with them."""
     from rerun.chunk import RrdReader
 
-    poses = _poses()
+    poses = _poses(exact_poses)
     big = [np.kron(im, np.ones((4, 4, 1), np.uint8)) for im in _images()]  # 384 x 256
     poses.camera = poses.camera.scaled(384, 256)
     response = _response(poses)
@@ -187,9 +173,9 @@ def test_the_recorded_values_are_the_inputs_scaled_to_the_recorded_image(tmp_pat
     np.testing.assert_allclose(got["Boxes2D:centers"][chosen.frame][0], centre, atol=1e-3)
 
 
-def test_a_clip_without_poses_or_answer_keeps_frames_and_scores_and_says_why(tmp_path):
+def test_a_clip_without_poses_or_answer_keeps_frames_and_scores_and_says_why(tmp_path, exact_poses):
     poses = ClipPoses.unposed(range(N), failure="the mapper registered no image")
-    response = _response(_poses())
+    response = _response(_poses(exact_poses))
     location = QueryLocation(None, None, None, "reconstruction", reason="no reconstruction")
     clip = ClipView(
         "c2", range(N), _images().__getitem__, poses,
@@ -207,7 +193,7 @@ def test_a_clip_without_poses_or_answer_keeps_frames_and_scores_and_says_why(tmp
     assert "query_1_1: no score signal" in joined
 
 
-def test_a_failed_write_leaves_no_file_under_the_complete_name(tmp_path):
+def test_a_failed_write_leaves_no_file_under_the_complete_name(tmp_path, exact_poses):
     images = _images()
 
     def read(frame: int) -> np.ndarray:
@@ -215,7 +201,7 @@ def test_a_failed_write_leaves_no_file_under_the_complete_name(tmp_path):
             raise InputError(f"frame {frame}", None, "a readable frame")
         return images[frame]
 
-    clip = ClipView("c1", range(N), read, _poses(), [])
+    clip = ClipView("c1", range(N), read, _poses(exact_poses), [])
     with pytest.raises(InputError, match="frame 7"):
         write_recording(tmp_path / "run.rrd", [clip], progress=False)
     assert list(tmp_path.iterdir()) == []
@@ -231,7 +217,7 @@ def test_unwritable_targets_are_named_before_any_work(tmp_path):
     assert list((tmp_path / "new").iterdir()) == []  # the probe is gone
 
 
-def test_locate_records_its_answer_or_why_there_is_none(tmp_path):
+def test_locate_records_its_answer_or_why_there_is_none(tmp_path, exact_poses):
     from egoloc.data.video import decode_video, write_video
     from egoloc.locate.answer import ModelInfo, assemble_answer
     from egoloc.locate.config import LocateConfig
@@ -239,7 +225,7 @@ def test_locate_records_its_answer_or_why_there_is_none(tmp_path):
 
     video = write_video(_images(), tmp_path / "v.mp4", fps=5)
     clip = decode_video(video, tmp_path / "frames", progress=False)
-    poses = _poses()
+    poses = _poses(exact_poses)
     info = ModelInfo(tmp_path / "m.pt", "ego4d", False)
     config = LocateConfig(progress=False)
     found = _response(poses)

@@ -43,30 +43,14 @@ from egoloc.report.scene3d import (
 CAMERA = Camera.pinhole(120.0, 120.0, 80.0, 60.0, 160, 120)
 
 
-def _walk(n: int, n_points: int, observe: bool = True, seed: int = 0) -> ClipPoses:
+def _walk(exact_poses, n: int, n_points: int, observe: bool = True, seed: int = 0) -> ClipPoses:
     """A camera walking three quarters of a circle at eye height (z up) looking at the middle
     of a room of uniform random points; observations by projection when ``observe``."""
     a = np.linspace(0, 1.5 * np.pi, n)
     eyes = np.stack([2 * np.cos(a), 2 * np.sin(a), np.full(n, 1.6)], 1)
     T = look_at(eyes, np.tile([0.0, 0.0, 0.8], (n, 1)), np.array([0.0, 0.0, 1.0]))
     points = np.random.default_rng(seed).uniform([-4, -4, 0], [4, 4, 3], (n_points, 3))
-    poses = ClipPoses.unposed(range(n), CAMERA)
-    poses.T_world_cam[:] = T
-    poses.source[:] = "mapper"
-    poses.num_inliers[:] = 200
-    poses.model_id[:] = 0
-    poses.points3d, poses.point_model_id = points, np.zeros(n_points, np.int64)
-    if observe:
-        pixels, ids, offsets = [], [], [0]
-        for i in range(n):
-            px = CAMERA.project(to_camera_frame(points, T[i]))
-            seen = np.flatnonzero(CAMERA.in_image(px))
-            pixels.append(px[seen])
-            ids.append(seen)
-            offsets.append(offsets[-1] + seen.size)
-        poses.obs_offsets = np.array(offsets)
-        poses.obs_pixels, poses.obs_point_ids = np.concatenate(pixels), np.concatenate(ids)
-    return poses
+    return exact_poses(T, points, CAMERA, observe, inliers=200)
 
 
 def _frame(i: int) -> np.ndarray:
@@ -92,8 +76,8 @@ def _json_blobs(text: str) -> dict[str, object]:
 # ------------------------------------------------------------------------------ the builders
 
 
-def test_clip_scene_subsamples_to_the_cap_and_keeps_each_points_colour():
-    poses = _walk(20, 3000, observe=False)
+def test_clip_scene_subsamples_to_the_cap_and_keeps_each_points_colour(exact_poses):
+    poses = _walk(exact_poses, 20, 3000, observe=False)
     colors = np.random.default_rng(1).integers(0, 256, (3000, 3), dtype=np.uint8)
     scene = clip_scene(poses, unit="m", colors=colors, max_points=500)
     assert scene.points.shape == (500, 3) and scene.total_points == 3000
@@ -108,8 +92,8 @@ def test_clip_scene_subsamples_to_the_cap_and_keeps_each_points_colour():
     np.testing.assert_array_equal(whole.points, poses.points3d)
 
 
-def test_colours_are_looked_up_for_the_kept_points_only():
-    poses = _walk(12, 800)
+def test_colours_are_looked_up_for_the_kept_points_only(exact_poses):
+    poses = _walk(exact_poses, 12, 800)
     frames = list(range(12))
     full = sparse_point_colors(800, poses.observations, frames, _frame)
     scene = clip_scene(poses, unit="m", read_image=_frame, max_points=300)
@@ -118,8 +102,8 @@ def test_colours_are_looked_up_for_the_kept_points_only():
     assert len(np.unique(scene.colors, axis=0)) > 50  # really taken from the frames
 
 
-def test_scale_and_model_apply_to_every_coordinate_and_frustums_fit_the_image():
-    poses = _walk(10, 200, observe=False)
+def test_scale_and_model_apply_to_every_coordinate_and_frustums_fit_the_image(exact_poses):
+    poses = _walk(exact_poses, 10, 200, observe=False)
     poses.model_id[7:] = 1  # the last frames are another reconstruction
     poses.point_model_id[150:] = 1
     one = clip_scene(poses, unit="m", model_id=0)
@@ -169,11 +153,11 @@ def test_without_a_reconstruction_the_view_says_what_is_missing():
     )
 
 
-def test_page_data_round_trips_and_each_clip_is_written_once():
-    poses = _walk(15, 400, observe=False)
+def test_page_data_round_trips_and_each_clip_is_written_once(exact_poses):
+    poses = _walk(exact_poses, 15, 400, observe=False)
     colors = np.random.default_rng(2).integers(0, 256, (400, 3), dtype=np.uint8)
     clip = clip_scene(poses, unit="m", colors=colors)
-    other = clip_scene(_walk(8, 50, observe=False, seed=3), unit="units")
+    other = clip_scene(_walk(exact_poses, 8, 50, observe=False, seed=3), unit="units")
     first = query_scene(
         clip, title="a</script><b>", query_frame=14, query_pose=poses.T_world_cam[14],
         responses=[(3, (1, 2, 3, 4), 0.812345), (5, (1, 2, 3, 4), 0.5)],
@@ -215,8 +199,8 @@ def test_decimals_keep_a_ten_thousandth_of_the_scene():
     assert decimals(1e9) == 0 and decimals(0.0) == 12
 
 
-def test_a_page_of_a_300_frame_clip_stays_under_5_mb():
-    poses = _walk(300, 120_000, observe=False)
+def test_a_page_of_a_300_frame_clip_stays_under_5_mb(exact_poses):
+    poses = _walk(exact_poses, 300, 120_000, observe=False)
     clip = clip_scene(poses, unit="m")
     rng = np.random.default_rng(0)
     scenes = [
@@ -245,7 +229,7 @@ def test_save_thumbnails_keeps_the_best_in_time_order(tmp_path):
 # ------------------------------------------------------------------------------ the VQ3D report
 
 
-def _vq3d_run(tmp_path: Path):
+def _vq3d_run(tmp_path: Path, exact_poses):
     """A registered clip with an answered query (truth known) and an unanswered one, and a
     clip that could not be reconstructed, with their frames on disk."""
     from egoloc.pipeline import ClipResult, Dataset
@@ -258,7 +242,7 @@ def _vq3d_run(tmp_path: Path):
         path = frames.path("clipA", i)
         path.parent.mkdir(parents=True, exist_ok=True)
         cv2.imwrite(str(path), cv2.cvtColor(_frame(i), cv2.COLOR_RGB2BGR))
-    poses = _walk(20, 1500)
+    poses = _walk(exact_poses, 20, 1500)
     poses.sim3, poses.units = Sim3(1.0, np.eye(3), np.zeros(3)), "metres"
     target, true_centre = np.array([0.4, 0.3, 0.8]), np.array([0.7, 0.3, 0.8])
     keys = [QueryKey("clipA", 0, "1"), QueryKey("clipA", 0, "2"), QueryKey("clipB", 0, "1")]
@@ -307,11 +291,11 @@ def _vq3d_run(tmp_path: Path):
     return dataset, results, true_centre
 
 
-def test_the_vq3d_report_has_an_html_version_with_a_3d_view_per_query(tmp_path):
+def test_the_vq3d_report_has_an_html_version_with_a_3d_view_per_query(tmp_path, exact_poses):
     from egoloc.pipeline import PipelineConfig
     from egoloc.report.vq3d import write_report
 
-    dataset, results, true_centre = _vq3d_run(tmp_path)
+    dataset, results, true_centre = _vq3d_run(tmp_path, exact_poses)
     md = write_report(tmp_path / "out", dataset, results, PipelineConfig(), "Succ 0.5")
     page = tmp_path / "out" / "report.html"
     text, markdown = page.read_text(), md.read_text()
@@ -336,11 +320,11 @@ def test_the_vq3d_report_has_an_html_version_with_a_3d_view_per_query(tmp_path):
     assert "https://" not in text and "http://" not in text  # nothing from the network
 
 
-def test_an_unwritable_report_folder_is_named(tmp_path):
+def test_an_unwritable_report_folder_is_named(tmp_path, exact_poses):
     from egoloc.pipeline import PipelineConfig
     from egoloc.report.vq3d import write_report
 
-    dataset, results, _ = _vq3d_run(tmp_path)
+    dataset, results, _ = _vq3d_run(tmp_path, exact_poses)
     (tmp_path / "out").mkdir()
     (tmp_path / "out" / "report").write_text("a file where the figures go")
     with pytest.raises(InputError, match=r"out[/\\]report: expected a folder the report can"):
@@ -414,12 +398,12 @@ def _browse(browser: str, page: Path, *args: str) -> subprocess.CompletedProcess
 
 
 @pytest.mark.slow
-def test_the_report_draws_its_3d_views_in_a_real_browser(tmp_path):
+def test_the_report_draws_its_3d_views_in_a_real_browser(tmp_path, exact_poses):
     from egoloc.pipeline import PipelineConfig
     from egoloc.report.vq3d import write_report
 
     browser = _chromium()
-    dataset, results, _ = _vq3d_run(tmp_path)
+    dataset, results, _ = _vq3d_run(tmp_path, exact_poses)
     write_report(tmp_path / "out", dataset, results, PipelineConfig(), "Succ 0.5")
     page = tmp_path / "out" / "report.html"
     text = page.read_text()

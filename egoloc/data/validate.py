@@ -24,11 +24,12 @@ from pathlib import Path
 
 import cv2
 
-from egoloc.data.ego4d.mapping import load_mapping, title_mismatch, titles_agree
+from egoloc.data.annotations import Annotations, load_annotations
+from egoloc.data.ego4d.mapping import title_mismatch, titles_agree
 from egoloc.data.ego4d.records import FrameBox, QueryKey
 from egoloc.data.ego4d.renderings import load_renderings
-from egoloc.data.ego4d.vq2d import VQ2DFile, VQ2DQuery, load_vq2d
-from egoloc.data.ego4d.vq3d import VQ3DQuery, load_vq3d
+from egoloc.data.ego4d.vq2d import VQ2DFile, VQ2DQuery
+from egoloc.data.ego4d.vq3d import VQ3DQuery
 from egoloc.data.frames import FrameSource
 from egoloc.data.manifest import MANIFEST_NAME, Manifest
 from egoloc.errors import EgolocError, InputError
@@ -212,25 +213,29 @@ def validate_vq2d(vq2d: VQ2DFile, frames: FrameSource, source: str) -> Validatio
 
 
 def validate_dataset(
-    manifest: Manifest, vq3d: str | os.PathLike[str] | None = None
+    manifest: Manifest,
+    vq3d: str | os.PathLike[str] | None = None,
+    annotations: Annotations | None = None,
 ) -> ValidationReport:
     """Every check of a dataset; the VQ3D ones when it has a VQ3D file or template (``vq3d``
     overrides the manifest's, as ``infer.py --vq3d`` does).
 
     Only the clips the VQ3D file asks about are checked then (the VQ2D file may hold more).
+
+    Args:
+        annotations: the dataset's files already loaded (default: loaded here, with ``vq3d``).
     """
     source = str(manifest.root / MANIFEST_NAME)
-    vq2d = load_vq2d(manifest.vq2d)
-    target = vq3d or manifest.vq3d or manifest.template
-    if target is None:
+    files = annotations or load_annotations(manifest, vq3d)
+    vq2d = files.vq2d
+    if files.vq3d is None:
         return validate_vq2d(vq2d, manifest.frames, source)
     report = ValidationReport(source, without_uid=vq2d.n_without_uid)
-    vq3d_file = load_vq3d(target)
-    if manifest.mapping is None:
+    vq3d_file = files.vq3d
+    mapping = files.mapping
+    if mapping is None:
         report.problems.append(f"{source}: mapping: expected the VQ3D-to-VQ2D mapping file")
         mapping = {}
-    else:
-        mapping = load_mapping(manifest.mapping)
     by_clip: dict[str, list[VQ3DQuery]] = {}
     for q3 in vq3d_file.queries:
         by_clip.setdefault(q3.key.clip_uid, []).append(q3)

@@ -137,10 +137,36 @@ def _infer():
     return module
 
 
+def test_the_checks_and_the_pipeline_share_one_load_of_the_files(dataset, monkeypatch):
+    import egoloc.data.annotations as annotations
+    from egoloc.pipeline import Dataset
+
+    manifest = Manifest.load(dataset)
+    files = annotations.load_annotations(manifest)
+    assert files.vq3d is not None and files.mapping and files.vq3d_path == manifest.vq3d
+
+    def refuse(path, *args, **kwargs):
+        raise AssertionError(f"{path} read again")
+
+    for name in ("load_vq2d", "load_vq3d", "load_mapping"):
+        monkeypatch.setattr(annotations, name, refuse)
+    assert validate_dataset(manifest, annotations=files).ok
+    loaded = Dataset.from_manifest(manifest, annotations=files)
+    assert loaded.vq2d is files.vq2d and loaded.vq3d is files.vq3d
+    with pytest.raises(AssertionError, match="read again"):  # without them, it loads
+        validate_dataset(manifest)
+
+
 @pytest.mark.slow
-def test_infer_on_the_prepared_dataset(dataset, tmp_path):
+def test_infer_on_the_prepared_dataset(dataset, tmp_path, monkeypatch):
+    import egoloc.data.annotations as annotations
+
     infer = _infer()
+    loads = []
+    load_vq2d = annotations.load_vq2d
+    monkeypatch.setattr(annotations, "load_vq2d", lambda p: loads.append(p) or load_vq2d(p))
     summary = infer.main(data=dataset, out=tmp_path / "run", report=False)
+    assert len(loads) == 1  # the dataset checks and the pipeline read the files once
     # the frames are block codes, not a scene: the pose stage is the first that needs content
     assert set(summary["failed_clips"]) == {
         CLIP_A1,
