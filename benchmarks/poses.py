@@ -13,7 +13,8 @@ poses are then compared with the true ones. Over all frames of all clips it repo
 - ``median_rotation_error_deg``: rotation error of the same frames;
 - ``s_per_frame``: seconds per frame of each step (calibration, features, matching, mapping,
   merging, localisation, registration, total), on this machine with ``--threads`` threads;
-- per clip: the same figures, the registration residual and any failure.
+- per clip: the same figures, the registration residual, any failure and ``unposed``: each
+  frame left without a pose, with why it could not be localised.
 
 Usage::
 
@@ -147,6 +148,8 @@ def run(args: argparse.Namespace, work: Path) -> dict[str, Any]:
                 "camera": None if poses.camera is None else poses.camera.to_dict(),
                 "true_camera": truth.camera.to_dict(),
                 "failure": poses.failure,
+                # each frame left unposed, with why it could not be localised
+                "unposed": ((poses.report or {}).get("localization") or {}).get("unposed", {}),
                 "timings_s": poses.timings,
             }
         )

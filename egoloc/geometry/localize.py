@@ -10,7 +10,7 @@ point expressed in the query frame's camera coordinates, ``inverse(T_world_query
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -82,41 +82,145 @@ def box_center(xyxy: ArrayLike) -> np.ndarray:
 
 
 def _reprojection(
-    point: np.ndarray, pixels: np.ndarray, cameras: Sequence[Camera], T_cam_world: np.ndarray
+    points: np.ndarray, pixels: np.ndarray, camera: Camera, T_cam_world: np.ndarray
 ) -> np.ndarray:
-    """Pixel residuals ``project_i(point) - pixels_i`` of one or more points.
+    """Pixel residuals ``project(point in view i) - pixels_i`` of candidate points.
 
     Args:
-        point: shape ``(..., 3)``.
-        pixels: shape ``(N, 2)``.
-        cameras: N cameras.
-        T_cam_world: world-to-camera transforms, shape ``(N, 4, 4)``.
+        points: ``S`` candidates for each of ``K`` points, shape ``(K, S, 3)``.
+        pixels: each point's pixel in its ``N`` views, shape ``(K, N, 2)``.
+        camera: the views' camera.
+        T_cam_world: world-to-camera transforms of the views, shape ``(K, N, 4, 4)``.
 
     Returns:
-        Shape ``(..., N, 2)``.
+        Shape ``(K, S, N, 2)``.
     """
-    p_cam = transform_points(T_cam_world, point[..., None, :])
-    proj = np.stack([cam.project(p_cam[..., i, :]) for i, cam in enumerate(cameras)], axis=-2)
-    return proj - pixels
+    p_cam = np.einsum("knij,ksj->ksni", T_cam_world[..., :3, :3], points)
+    p_cam += T_cam_world[:, None, :, :3, 3]
+    return camera.project(p_cam) - pixels[:, None]
+
+
+@dataclass(frozen=True)
+class Triangulation:
+    """Points triangulated by :func:`triangulate_many`.
+
+    Attributes:
+        points: world points, shape ``(K, 3)`` (meaningless where ``failure`` is set).
+        errors: reprojection error of each point in each view, pixels, shape ``(K, N)``.
+        failure: 0 where the point was triangulated, else why not (a key of ``FAILURES``),
+            shape ``(K,)``.
+        parallax_deg: the largest angle between two of its viewing rays, shape ``(K,)``.
+    """
+
+    points: np.ndarray
+    errors: np.ndarray
+    failure: np.ndarray
+    parallax_deg: np.ndarray
+
+    @property
+    def ok(self) -> np.ndarray:
+        """Shape ``(K,)``: the points triangulated."""
+        return self.failure == 0
+
+
+FAILURES = {
+    1: "a pixel has no viewing ray (outside the camera model)",
+    2: "insufficient baseline (all camera centres coincide)",
+    3: "the rays are parallel (point at infinity)",
+    4: "the rays do not meet in front of every camera",
+    5: "insufficient baseline: parallax below the minimum",
+}
+"""Why :func:`triangulate_many` could not triangulate a point, by failure code."""
+
+
+def triangulate_many(
+    pixels: ArrayLike, camera: Camera, T_world_cams: ArrayLike, min_parallax_deg: float = 1.0
+) -> Triangulation:
+    """Triangulate ``K`` points, each seen in ``N >= 2`` views of one camera, all at once.
+
+    Per point: linear triangulation (DLT) on the undistorted rays in a frame centred on its
+    cameras and scaled by their spread (for conditioning), then Gauss-Newton on the pixel
+    reprojection error through the full camera model (a step that does not lower it ends the
+    point's refinement).
+
+    Args:
+        pixels: each point's pixel in each of its views, shape ``(K, N, 2)``.
+        camera: the views' camera.
+        T_world_cams: camera-to-world poses of those views, shape ``(K, N, 4, 4)``.
+        min_parallax_deg: the largest angle between two viewing rays at a point must be at
+            least this, or its depth along the rays is not determined.
+
+    Returns:
+        The points, their errors and why any could not be triangulated.
+
+    Raises:
+        ValueError: on bad shapes or fewer than two views.
+    """
+    pixels = as_array(pixels, (2,), "pixels")
+    T = as_array(T_world_cams, (4, 4), "T_world_cams")
+    if pixels.ndim != 3 or T.shape != pixels.shape[:2] + (4, 4):
+        raise ValueError(
+            f"triangulate: expected pixels (K, N, 2) and T_world_cams (K, N, 4, 4), got "
+            f"{pixels.shape} and {T.shape}"
+        )
+    k, n = pixels.shape[:2]
+    if n < 2:
+        raise ValueError(f"triangulate: needs at least 2 views, got {n}")
+    failure = np.zeros(k, dtype=np.int64)
+
+    def fail(code: int, where: np.ndarray) -> None:
+        failure[(failure == 0) & where] = code
+
+    rays = camera.unproject(pixels)
+    fail(1, ~np.all(np.isfinite(rays), axis=(1, 2)))
+    rays = np.where(np.isfinite(rays), rays, 0.0)
+    centers = T[..., :3, 3]
+    origin = centers.mean(axis=1)
+    baseline = np.linalg.norm(centers - origin[:, None], axis=-1).max(axis=1)
+    fail(2, baseline < 1e-12 * np.maximum(1.0, np.abs(origin).max(axis=-1)))
+    scale = np.where(failure == 0, baseline, 1.0)
+    T_cam_world = invert_pose(T)
+    P = T_cam_world[..., :3, :].copy()
+    P[..., 3] += np.einsum("knij,kj->kni", P[..., :3], origin)
+    P[..., :3] *= scale[:, None, None, None]
+    A = np.concatenate(
+        [
+            rays[..., 0:1] * P[..., 2, :] - P[..., 0, :],
+            rays[..., 1:2] * P[..., 2, :] - P[..., 1, :],
+        ],
+        axis=1,
+    )
+    X = np.linalg.svd(A)[2][:, -1]
+    fail(3, np.abs(X[:, 3]) < 1e-12 * np.linalg.norm(X[:, :3], axis=-1))
+    w = np.where(failure == 0, X[:, 3], 1.0)
+    point = origin + scale[:, None] * X[:, :3] / w[:, None]
+    depths = np.einsum("knj,kj->kn", T_cam_world[..., 2, :3], point) + T_cam_world[..., 2, 3]
+    fail(4, np.any(depths <= 0, axis=1))
+    dirs = point[:, None] - centers
+    dirs /= np.maximum(np.linalg.norm(dirs, axis=-1, keepdims=True), 1e-300)
+    cosines = np.clip(np.einsum("kai,kbi->kab", dirs, dirs), -1.0, 1.0)
+    parallax = np.degrees(np.arccos(cosines)).max(axis=(1, 2))
+    fail(5, parallax < min_parallax_deg)
+    ok = failure == 0
+    if ok.any():
+        point[ok] = _refine(point[ok], pixels[ok], camera, T_cam_world[ok], scale[ok])
+    errors = np.linalg.norm(_reprojection(point[:, None], pixels, camera, T_cam_world), axis=-1)
+    return Triangulation(point, errors[:, 0], failure, parallax)
 
 
 def triangulate(
     pixels: ArrayLike,
-    cameras: Camera | Sequence[Camera],
+    camera: Camera,
     T_world_cams: ArrayLike,
     min_parallax_deg: float = 1.0,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Triangulate one point from N views.
-
-    Linear triangulation (DLT) on the undistorted rays, then Gauss-Newton on the pixel
-    reprojection error through the full camera models.
+    """Triangulate one point from N views (:func:`triangulate_many` of one point).
 
     Args:
         pixels: the point's pixel in each view, shape ``(N, 2)``, N >= 2.
-        cameras: one camera shared by all views, or N cameras.
+        camera: the views' camera.
         T_world_cams: camera-to-world poses, shape ``(N, 4, 4)``.
-        min_parallax_deg: the largest angle between two viewing rays at the point must be at
-            least this, or the depth along the rays is not determined.
+        min_parallax_deg: see :func:`triangulate_many`.
 
     Returns:
         ``(point (3,), errors (N,))``: the world point and its reprojection error in pixels in
@@ -133,76 +237,50 @@ def triangulate(
             f"triangulate: expected pixels (N, 2) and T_world_cams (N, 4, 4), got "
             f"{pixels.shape} and {T.shape}"
         )
-    n = len(pixels)
-    if n < 2:
-        raise ValueError(f"triangulate: needs at least 2 views, got {n}")
-    cams = [cameras] * n if isinstance(cameras, Camera) else list(cameras)
-    if len(cams) != n:
-        raise ValueError(f"triangulate: {n} views but {len(cams)} cameras")
-    rays = np.stack([cam.unproject(px) for cam, px in zip(cams, pixels, strict=True)])
-    if not np.all(np.isfinite(rays)):
-        raise ValueError("triangulate: a pixel has no viewing ray (outside the camera model)")
-    centers = T[:, :3, 3]
-    origin = centers.mean(axis=0)
-    baseline = np.linalg.norm(centers - origin, axis=-1).max()
-    if baseline < 1e-12 * max(1.0, np.abs(origin).max()):
-        raise ValueError("triangulate: insufficient baseline (all camera centres coincide)")
-    # DLT in a frame centred on the cameras and scaled by the baseline, for conditioning.
-    T_cam_world = invert_pose(T)
-    P = T_cam_world[:, :3, :].copy()
-    P[:, :, 3] += P[:, :, :3] @ origin
-    P[:, :, :3] *= baseline
-    A = np.concatenate(
-        [
-            rays[:, 0:1] * P[:, 2] - P[:, 0],
-            rays[:, 1:2] * P[:, 2] - P[:, 1],
-        ]
-    )
-    X = np.linalg.svd(A)[2][-1]
-    if abs(X[3]) < 1e-12 * np.linalg.norm(X[:3]):
-        raise ValueError("triangulate: the rays are parallel (point at infinity)")
-    point = origin + baseline * X[:3] / X[3]
-    depths = transform_points(T_cam_world, point)[:, 2]
-    if np.any(depths <= 0):
-        raise ValueError("triangulate: the rays do not meet in front of every camera")
-    dirs = point - centers
-    dirs /= np.linalg.norm(dirs, axis=-1, keepdims=True)
-    parallax = np.degrees(np.arccos(np.clip(dirs @ dirs.T, -1.0, 1.0))).max()
-    if parallax < min_parallax_deg:
+    result = triangulate_many(pixels[None], camera, T[None], min_parallax_deg)
+    code = int(result.failure[0])
+    if code == 5:
         raise ValueError(
-            f"triangulate: insufficient baseline: parallax {parallax:.3g} deg "
+            f"triangulate: insufficient baseline: parallax {result.parallax_deg[0]:.3g} deg "
             f"< {min_parallax_deg} deg"
         )
-    point = _refine(point, pixels, cams, T_cam_world, baseline)
-    errors = np.linalg.norm(_reprojection(point, pixels, cams, T_cam_world), axis=-1)
-    return point, errors
+    if code:
+        raise ValueError(f"triangulate: {FAILURES[code]}")
+    return result.points[0], result.errors[0]
 
 
 def _refine(
     point: np.ndarray,
     pixels: np.ndarray,
-    cams: Sequence[Camera],
+    camera: Camera,
     T_cam_world: np.ndarray,
-    scale: float,
+    scale: np.ndarray,
 ) -> np.ndarray:
-    """Gauss-Newton on the summed squared reprojection error; steps that do not lower it are
-    rejected. Central-difference Jacobian with a step relative to ``scale``."""
+    """Gauss-Newton on each point's summed squared reprojection error (shapes as in
+    :func:`triangulate_many`, ``point`` ``(K, 3)``, ``scale`` ``(K,)``); a step that does not
+    lower it ends that point's refinement. Central-difference Jacobian with a step relative to
+    ``scale``."""
+    k = len(point)
     h = 1e-6 * scale
-    steps = np.concatenate([np.eye(3), -np.eye(3)]) * h
-    res = _reprojection(point, pixels, cams, T_cam_world).reshape(-1)
-    cost = res @ res
+    steps = np.concatenate([np.eye(3), -np.eye(3)])[None] * h[:, None, None]
+    res = _reprojection(point[:, None], pixels, camera, T_cam_world).reshape(k, -1)
+    cost = np.einsum("ki,ki->k", res, res)
+    active = np.ones(k, dtype=bool)
     for _ in range(_GN_ITERS):
-        around = _reprojection(point + steps, pixels, cams, T_cam_world).reshape(6, -1)
-        J = ((around[:3] - around[3:]) / (2 * h)).T
-        if not np.all(np.isfinite(J)):
+        around = _reprojection(point[:, None] + steps, pixels, camera, T_cam_world)
+        around = around.reshape(k, 6, -1)
+        J = np.swapaxes((around[:, :3] - around[:, 3:]) / (2 * h[:, None, None]), 1, 2)
+        active &= np.all(np.isfinite(J), axis=(1, 2))
+        if not active.any():
             break
-        delta = np.linalg.lstsq(J, -res, rcond=None)[0]
+        J = np.where(active[:, None, None], J, 0.0)
+        delta = -np.einsum("kij,kj->ki", np.linalg.pinv(J), res)
         cand = point + delta
-        cand_res = _reprojection(cand, pixels, cams, T_cam_world).reshape(-1)
-        cand_cost = cand_res @ cand_res
-        if not np.isfinite(cand_cost) or cand_cost >= cost:
-            break
-        point, res, cost = cand, cand_res, cand_cost
-        if np.linalg.norm(delta) < 1e-12 * scale:
-            break
+        cand_res = _reprojection(cand[:, None], pixels, camera, T_cam_world).reshape(k, -1)
+        cand_cost = np.einsum("ki,ki->k", cand_res, cand_res)
+        better = active & np.isfinite(cand_cost) & (cand_cost < cost)
+        point = np.where(better[:, None], cand, point)
+        res = np.where(better[:, None], cand_res, res)
+        cost = np.where(better, cand_cost, cost)
+        active = better & (np.linalg.norm(delta, axis=-1) >= 1e-12 * scale)
     return point

@@ -78,7 +78,7 @@ def test_triangulate_known_point_from_three_views() -> None:
     assert errors.shape == (3,) and errors.max() < 1e-6
     # Noisy pixels: Gauss-Newton lowers the error below the linear estimate and stays close.
     noisy = pixels + [[0.5, -0.3], [-0.4, 0.2], [0.1, 0.6]]
-    est_n, err_n = triangulate(noisy, [FISHEYE, FISHEYE, FISHEYE], T)
+    est_n, err_n = triangulate(noisy, FISHEYE, T)
     assert np.linalg.norm(est_n - point) < 0.02
     assert np.sqrt((err_n**2).mean()) < np.sqrt(
         (np.array([0.5, 0.3, 0.4, 0.2, 0.1, 0.6]) ** 2).sum() / 3

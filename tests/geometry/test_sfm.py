@@ -30,6 +30,7 @@ from egoloc.geometry.sfm.localization import (
     pair_matches,
     triangulated_correspondences,
 )
+from egoloc.geometry.sfm.matching import choose_map_frames, map_frame_pairs, sequential_pairs
 from egoloc.geometry.sfm.record import ClipPoses, PosedFrame, assemble_poses
 from egoloc.geometry.sfm.steps import StepLog
 from egoloc.geometry.sim3 import Sim3
@@ -318,6 +319,42 @@ def test_config_validation_and_initial_camera() -> None:
     cam = initial_camera(SfMConfig(initial_focal_factor=0.5), 640, 480)
     assert cam.model == "RADIAL_FISHEYE"
     np.testing.assert_allclose(cam.params, [320.0, 320.0, 240.0, 0.0, 0.0])
+
+
+def test_sequential_pairs_are_colmaps() -> None:
+    names = [f"{i}" for i in range(40)]
+    plain = sequential_pairs(names, 3, quadratic=False)
+    assert plain[:4] == [("0", "1"), ("0", "2"), ("0", "3"), ("1", "2")]
+    assert len(plain) == 3 * 40 - 6  # the last three have fewer successors
+    quadratic = sequential_pairs(names, 6, quadratic=True)
+    assert [b for a, b in quadratic if a == "0"] == ["1", "2", "3", "4", "5", "6", "8", "16", "32"]
+    assert [b for a, b in quadratic if a == "30"] == ["31", "32", "33", "34", "35", "36", "38"]
+
+
+def test_map_frames_are_the_sharpest_of_each_run_and_the_others_meet_their_nearest() -> None:
+    names = [f"frames/{i:06d}.jpg" for i in range(10)]
+    keypoints = [5, 9, 9, 1, 0, 2, 7, 7, 3, 4]
+    assert choose_map_frames(names, keypoints, 1) == names
+    chosen = choose_map_frames(names, keypoints, 3)  # runs 0-2, 3-5, 6-8, 9
+    assert chosen == [names[1], names[5], names[6], names[9]]
+    pairs = map_frame_pairs(
+        names, chosen, SfMConfig(overlap=2, quadratic_overlap=False, map_neighbors=2)
+    )
+    among = [(chosen[0], chosen[1]), (chosen[0], chosen[2]), (chosen[1], chosen[2]),
+             (chosen[1], chosen[3]), (chosen[2], chosen[3])]  # fmt: skip
+    assert pairs[:5] == among
+    others = {a: sorted(b for x, b in pairs[5:] if x == a) for a, _ in pairs[5:]}
+    assert set(others) == set(names) - set(chosen)
+    assert others[names[0]] == [names[1], names[5]]  # frames 1 and 5 are nearest to 0
+    assert others[names[7]] == [names[5], names[6]]  # 6 at 1, then 5 and 9 at 2: the first
+    assert others[names[8]] == [names[6], names[9]]
+
+
+def test_config_refuses_map_frames_with_loop_detection() -> None:
+    with pytest.raises(InputError, match="map_every"):
+        SfMConfig(map_every=3, vocab_tree_path="tree.bin")
+    with pytest.raises(InputError, match="map_neighbors"):
+        SfMConfig(map_neighbors=0)
 
 
 def test_config_fingerprint_counts_what_each_step_depends_on() -> None:

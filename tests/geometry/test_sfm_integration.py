@@ -111,29 +111,37 @@ def _degrade(path, out) -> None:
 
 
 def test_frames_kept_from_the_mapper_are_localised(clip, tmp_path) -> None:
-    """The mapper sees every other frame only; the rest, two of them degraded, are localised
-    against its map and agree with the truth as well as the mapper's poses do."""
+    """The mapper sees one frame of each pair, the one with more keypoints; the rest, two of
+    them degraded, are localised against its map and agree with the truth as well as the
+    mapper's poses do. A blank frame cannot be posed, and the report says why."""
     frames, _, camera, truth = clip
-    degraded = {15, 27}
+    degraded, blank = {15, 27}, 33
     copies = []
     for fn, path in frames:
         out = tmp_path / "frames" / f"{fn:06d}.jpg"
         out.parent.mkdir(exist_ok=True)
         if fn in degraded:
             _degrade(path, out)
+        elif fn == blank:
+            cv2.imwrite(str(out), np.full((240, 320, 3), 128, dtype=np.uint8))
         else:
             shutil.copyfile(path, out)
         copies.append((fn, out))
     conf = SfMConfig(max_num_features=2048, map_every=2)
     poses = reconstruct(copies, tmp_path / "sfm", conf, camera)
-    odd = poses.frame_numbers % 2 == 1
-    assert np.all(poses.source[~odd] == "mapper")
+    in_map = poses.source == "mapper"
+    assert np.all(in_map.reshape(-1, 2).sum(axis=1) == 1)  # one map frame in each pair
+    assert not in_map[[15, 27, blank]].any()  # the blurred and the blank frames lose
+    odd = ~in_map & (poses.frame_numbers != blank)
     assert np.all(poses.source[odd] == "localized")
     assert np.all(poses.num_inliers[odd] >= conf.loc_min_inliers)
     assert np.all(poses.inlier_ratio[odd] >= conf.loc_min_inlier_ratio)
+    assert poses.report["localization"]["unposed"] == {
+        str(blank): "no SIFT keypoints (a blank or fully blurred image)"
+    }
     # compare with the truth after one Sim3 fitted on the mapper's frames only
     G = truth.T_world_cam[poses.frame_numbers]
-    mapper = ~odd
+    mapper = in_map
     sim3 = _align(poses.T_world_cam[mapper], G[mapper])
     aligned = sim3.apply_pose(poses.T_world_cam)
     centre = np.linalg.norm(aligned[:, :3, 3] - G[:, :3, 3], axis=1) / truth.room_size.max()

@@ -25,6 +25,7 @@ _STEP_SETTINGS: dict[str, tuple[str, ...]] = {
         "max_image_size",
         "max_num_features",
         "peak_threshold",
+        "first_octave",
     ),
     # the matches and the mapper's models
     "mapping": (
@@ -41,6 +42,7 @@ _STEP_SETTINGS: dict[str, tuple[str, ...]] = {
         "ba_global_max_num_iterations",
         "min_model_size",
         "map_every",
+        "map_neighbors",
         "seed",
     ),
 }
@@ -67,6 +69,9 @@ class SfMConfig:
     max_image_size: int = -1  # longest side SIFT sees (-1: full resolution)
     max_num_features: int = 8192
     peak_threshold: float = 0.003  # SIFT contrast threshold (COLMAP: 0.0067); more in blur
+    # SIFT's first octave: -1 (COLMAP's) doubles the image first, for fine detail; 0 starts at
+    # full size: about 4x faster and 4x fewer keypoints
+    first_octave: int = -1
     # matching
     overlap: int = 10
     quadratic_overlap: bool = True
@@ -83,7 +88,11 @@ class SfMConfig:
     abs_pose_min_inlier_ratio: float = 0.2
     ba_global_max_num_iterations: int = 30
     min_model_size: int = 10
-    map_every: int = 1  # the mapper sees every k-th frame; the others are localised
+    # the mapper sees one frame in each run of map_every (the one with most keypoints), matched
+    # with the others it sees; every other frame is matched with its map_neighbors nearest map
+    # frames and localised against the map
+    map_every: int = 1
+    map_neighbors: int = 4
     # localisation of unregistered frames
     localize: bool = True
     loc_neighbors: int = 10  # nearest posed frames each unposed frame is matched against
@@ -91,6 +100,7 @@ class SfMConfig:
     loc_keyframes: bool = True  # also match unposed frames to keyframes of the whole clip
     keyframes: int = 30  # posed frames an image of unknown place is first matched against
     keyframe_refs: int = 3  # best of those whose neighbourhoods are matched next
+    keyframe_span: int = 20  # posed frames of each such neighbourhood
     loc_rounds: int = 2  # localised frames serve as references in the next round
     loc_min_inliers: int = 15
     loc_min_inlier_ratio: float = 0.1
@@ -115,6 +125,12 @@ class SfMConfig:
             raise InputError("SfMConfig", "mapper", '"incremental" or "global"', self.mapper)
         if self.map_every < 1:
             raise InputError("SfMConfig", "map_every", "a positive integer", self.map_every)
+        if self.map_every > 1 and self.vocab_tree_path:
+            raise InputError(
+                "SfMConfig", "map_every", "1 with loop detection (vocab_tree_path)", self.map_every
+            )
+        if self.map_neighbors < 1:
+            raise InputError("SfMConfig", "map_neighbors", "a positive integer", self.map_neighbors)
         if self.reg_min_renderings < 3:
             raise InputError(
                 "SfMConfig",

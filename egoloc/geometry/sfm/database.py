@@ -128,14 +128,26 @@ def image_ids_by_name(db_path: Path) -> dict[str, int]:
         return {im.name: int(im.image_id) for im in db.read_all_images()}
 
 
+def keypoint_counts(db_path: Path, names: Sequence[str]) -> list[int]:
+    """How many keypoints each image of ``names`` has (0: none extracted)."""
+    ids = image_ids_by_name(db_path)
+    with open_database(db_path) as db:
+        return [int(db.num_keypoints_for_image(ids[n])) if n in ids else 0 for n in names]
+
+
+def frame_number(name: str) -> int | None:
+    """The frame number of a clip frame's image name (``frames/<number>.<ext>``), else ``None``."""
+    m = _FRAME_NAME.match(name)
+    return int(m.group(1)) if m else None
+
+
 def frame_images(db_path: Path) -> dict[int, tuple[int, str]]:
-    """Database image id and name of every clip frame (images named
-    ``frames/<number>.<ext>``), by frame number."""
+    """Database image id and name of every clip frame, by frame number."""
     out = {}
     for name, image_id in image_ids_by_name(db_path).items():
-        m = _FRAME_NAME.match(name)
-        if m:
-            out[int(m.group(1))] = (image_id, name)
+        fn = frame_number(name)
+        if fn is not None:
+            out[fn] = (image_id, name)
     return out
 
 

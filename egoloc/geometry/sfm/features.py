@@ -54,6 +54,7 @@ def extract_features(
     options.max_image_size = conf.max_image_size
     options.sift.max_num_features = conf.max_num_features
     options.sift.peak_threshold = conf.peak_threshold
+    options.sift.first_octave = conf.first_octave
     with colmap_quiet():
         pycolmap.extract_features(
             db_path,

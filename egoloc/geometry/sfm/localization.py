@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -23,7 +23,7 @@ import pycolmap
 from tqdm import tqdm
 
 from egoloc.geometry.camera import Camera
-from egoloc.geometry.localize import triangulate
+from egoloc.geometry.localize import triangulate_many
 from egoloc.geometry.pose import pose_from_colmap
 from egoloc.geometry.sfm.config import SfMConfig, SfMFailure
 from egoloc.geometry.sfm.database import colmap_quiet, frame_images, open_database
@@ -171,20 +171,19 @@ def triangulated_correspondences(
         for k, r in m:
             if int(k) not in skipped:
                 views.setdefault(int(k), []).append((ref_id, int(r)))
-    kps, points = [], []
+    by_count: dict[int, list[int]] = {}  # keypoints by their number of views: one batch each
     for k, seen in views.items():
-        if len(seen) < 2:
-            continue
-        pixels = np.array([ref_keypoints[ref_id][r] for ref_id, r in seen])
-        T = np.stack([refs[ref_id].T_world_cam for ref_id, _ in seen])
-        try:
-            point, errors = triangulate(pixels, camera, T, min_parallax_deg=conf.loc_min_tri_angle)
-        except ValueError:
-            continue
-        if np.all(errors < conf.loc_tri_max_error):
-            kps.append(k)
-            points.append(point)
-    return np.array(kps, dtype=np.int64), np.array(points, dtype=np.float64).reshape(-1, 3)
+        if len(seen) >= 2:
+            by_count.setdefault(len(seen), []).append(k)
+    kps, points = [np.zeros(0, dtype=np.int64)], [np.zeros((0, 3))]
+    for keys in by_count.values():
+        pixels = np.array([[ref_keypoints[ref_id][r] for ref_id, r in views[k]] for k in keys])
+        T = np.array([[refs[ref_id].T_world_cam for ref_id, _ in views[k]] for k in keys])
+        result = triangulate_many(pixels, camera, T, min_parallax_deg=conf.loc_min_tri_angle)
+        good = result.ok & np.all(result.errors < conf.loc_tri_max_error, axis=1)
+        kps.append(np.array(keys, dtype=np.int64)[good])
+        points.append(result.points[good])
+    return np.concatenate(kps), np.concatenate(points)
 
 
 def estimate_pose(
@@ -240,6 +239,7 @@ def localize_images(
     estimate_focal: bool = False,
     desc: str = "localising",
     model_ids: Sequence[int] | None = None,
+    refused: dict[int, str] | None = None,
 ) -> dict[int, Localization]:
     """Pose images against the map of ``poses`` through their matches to its posed frames.
 
@@ -257,6 +257,7 @@ def localize_images(
         camera: the images' intrinsics.
         estimate_focal: estimate the focal length (images of unknown intrinsics).
         model_ids: the models to try (default: all).
+        refused: filled with why each image not posed was refused, in words, by image id.
 
     Returns:
         The poses found, by image id.
@@ -272,11 +273,13 @@ def localize_images(
         raise SfMFailure("cannot localise against a map without intrinsics")
     ref_keypoints: dict[int, np.ndarray] = {}
     found: dict[int, Localization] = {}
+    why = refused if refused is not None else {}
     with open_database(db_path) as db:
         for image_id in tqdm(list(image_ids), desc=desc, unit="image", leave=False):
             image_id = int(image_id)
             keypoints = np.asarray(db.read_keypoints(image_id))
             if not len(keypoints):
+                why[image_id] = "no SIFT keypoints (a blank or fully blurred image)"
                 continue
             best = None
             for model_id, refs in refs_by_model.items():
@@ -302,10 +305,16 @@ def localize_images(
                 if best is None or len(candidate[1]) > len(best[1]):
                     best = candidate
             if best is None or len(best[1]) < conf.loc_min_inliers:
+                n = 0 if best is None else len(best[1])
+                why[image_id] = (
+                    f"{n} matches to map points, fewer than {conf.loc_min_inliers} "
+                    f"(loc_min_inliers): its matched posed frames see little of what it sees"
+                )
                 continue
             model_id, kp, xyz, pid = best
             estimate = estimate_pose(keypoints[kp, :2], xyz, camera, conf, estimate_focal)
             if estimate is None:
+                why[image_id] = f"no pose agrees with its {len(kp)} matches to map points"
                 continue
             T, mask, used = estimate
             loc = Localization(
@@ -323,6 +332,12 @@ def localize_images(
                 and loc.inlier_ratio >= conf.loc_min_inlier_ratio
             ):
                 found[image_id] = loc
+                why.pop(image_id, None)
+            else:
+                why[image_id] = (
+                    f"its best pose has {len(loc.point_ids)} inliers of {len(kp)} matches "
+                    f"(needs {conf.loc_min_inliers} and a ratio of {conf.loc_min_inlier_ratio})"
+                )
     return found
 
 
@@ -339,18 +354,27 @@ def _neighbour_pairs(
 
 
 def localize_unregistered(
-    poses: ClipPoses, db_path: Path, conf: SfMConfig
+    poses: ClipPoses, db_path: Path, conf: SfMConfig, matched_frames: Collection[int] = ()
 ) -> tuple[ClipPoses, dict[str, Any]]:
     """Pose the frames the mapper left without a pose.
 
     In each of ``conf.loc_rounds`` rounds, every unposed frame is matched to its
     ``conf.loc_neighbors`` nearest posed frames (again, with guided matching, when
-    ``conf.loc_guided_matching``; pairs of an earlier round are not matched again) and localised
+    ``conf.loc_guided_matching``; pairs of an earlier round are not matched again) and, the
+    first time it is matched so, to keyframes of the whole clip (``conf.loc_keyframes``:
+    :func:`~egoloc.geometry.sfm.matching.match_to_keyframes`), then localised
     (:func:`localize_images`); the points triangulated for a localised frame join the map,
     and frames posed in a round serve as references in the next.
 
+    Args:
+        matched_frames: frames already matched with their nearest map frames (those left out
+            of a map of every ``map_every``-th frame): the first round localises them with
+            those matches only, and they are matched as above only if it fails.
+
     Returns:
-        ``(poses, report)``: the new poses (source ``"localized"``) and counts per round.
+        ``(poses, report)``: the new poses (source ``"localized"``); the report's
+        ``"rounds"`` (counts per round) and ``"unposed"`` (each frame left without a pose, by
+        frame number, with why it could not be localised, in words).
     """
     camera = poses.camera
     if camera is None:
@@ -362,20 +386,24 @@ def localize_unregistered(
     report: dict[str, Any] = {"rounds": []}
     current = poses
     matched: set[tuple[str, str]] = set()
+    searched: set[int] = set()  # frames matched to the keyframes of the whole clip
+    why: dict[int, str] = {}  # why each frame was last refused
     for r in range(conf.loc_rounds):
         targets = [int(fn) for fn in current.frame_numbers[~current.posed] if int(fn) in ids]
         posed = [int(fn) for fn in current.frame_numbers[current.posed]]
         if not targets or not posed:
             break
+        fresh = [t for t in targets if r > 0 or t not in matched_frames]
         pairs = [
-            p
-            for p in _neighbour_pairs(targets, posed, names, conf.loc_neighbors)
-            if p not in matched
+            p for p in _neighbour_pairs(fresh, posed, names, conf.loc_neighbors) if p not in matched
         ]
         match_pairs(db_path, pairs, conf, guided=conf.loc_guided_matching)
         matched.update(pairs)
-        if conf.loc_keyframes and r == 0:
-            match_to_keyframes(db_path, [names[t] for t in targets], current, conf)
+        unsearched = sorted(set(fresh) - searched)
+        if conf.loc_keyframes and unsearched:
+            match_to_keyframes(db_path, [names[t] for t in unsearched], current, conf)
+            searched.update(unsearched)
+        refused: dict[int, str] = {}
         found = localize_images(
             db_path,
             [ids[t] for t in targets],
@@ -384,7 +412,9 @@ def localize_unregistered(
             camera,
             conf,
             desc=f"localising (round {r + 1})",
+            refused=refused,
         )
+        why |= {id_to_frame[i]: reason for i, reason in refused.items()}
         records = posed_frames(current)
         points, point_model = [current.points3d], [current.point_model_id]
         n_points, n_new = len(current.points3d), 0
@@ -426,4 +456,9 @@ def localize_unregistered(
         )
         if not found:
             break
+    report["unposed"] = {
+        str(fn): why.get(fn, "no SIFT features in the database" if fn not in ids else
+                         "no posed frame to localise it against")
+        for fn in (int(f) for f in current.frame_numbers[~current.posed])
+    }  # fmt: skip
     return current, report

@@ -1,7 +1,7 @@
 """Matching and two-view verification of a clip's images in its COLMAP database: each frame
-against its successors (:func:`match_sequential`), given pairs (:func:`match_pairs`), and
-images of unknown place against the posed frames of the whole clip
-(:func:`match_to_keyframes`).
+against its successors (:func:`match_sequential`), given pairs (:func:`match_pairs`; the
+pairs of a map of every ``map_every``-th frame: :func:`map_frame_pairs`), and images of
+unknown place against the posed frames of the whole clip (:func:`match_to_keyframes`).
 """
 
 from __future__ import annotations
@@ -94,6 +94,49 @@ def match_pairs(
         _match(pycolmap.match_image_pairs, db_path, pairing, conf, guided)
 
 
+def sequential_pairs(names: Sequence[str], overlap: int, quadratic: bool) -> list[tuple[str, str]]:
+    """COLMAP's sequential pairs over ``names`` in their order: each with its ``overlap``
+    successors and, when ``quadratic``, with the successors ``2**k`` places on (``k <
+    overlap``)."""
+    steps = set(range(1, overlap + 1))
+    if quadratic:
+        steps |= {1 << k for k in range(overlap)}
+    return [
+        (names[i], names[i + d])
+        for i in range(len(names))
+        for d in sorted(steps)
+        if i + d < len(names)
+    ]
+
+
+def choose_map_frames(names: Sequence[str], keypoints: Sequence[int], every: int) -> list[str]:
+    """The frames the mapper sees: in each run of ``every`` frames (``names`` in time order),
+    the one with the most SIFT keypoints (the sharpest, as blur removes them), the first of
+    equals."""
+    chosen = []
+    for start in range(0, len(names), every):
+        window = np.asarray(keypoints[start : start + every])
+        chosen.append(names[start + int(np.argmax(window))])
+    return chosen
+
+
+def map_frame_pairs(
+    names: Sequence[str], map_names: Sequence[str], conf: SfMConfig
+) -> list[tuple[str, str]]:
+    """The pairs matched when the mapper sees ``map_names`` only: those frames sequentially
+    among themselves (``conf.overlap``, quadratic steps), and every other frame with its
+    ``conf.map_neighbors`` nearest map frames in time (``names`` in time order)."""
+    pairs = sequential_pairs(map_names, conf.overlap, conf.quadratic_overlap)
+    position = {n: i for i, n in enumerate(names)}
+    at = np.array([position[n] for n in map_names])
+    chosen = set(map_names)
+    for i, name in enumerate(names):
+        if name not in chosen:
+            near = np.argsort(np.abs(at - i), kind="stable")[: conf.map_neighbors]
+            pairs.extend((name, map_names[j]) for j in sorted(near))
+    return pairs
+
+
 def _keyframes(poses: ClipPoses, count: int) -> list[int]:
     """Up to ``count`` posed frames spread evenly over the clip, per model."""
     chosen: list[int] = []
@@ -108,15 +151,16 @@ def match_to_keyframes(
     db_path: Path, names: Sequence[str], poses: ClipPoses, conf: SfMConfig
 ) -> None:
     """Match images (by name) to the clip's posed frames without knowing where they are:
-    first to ``conf.keyframes`` posed frames spread evenly over each model, then to the posed
-    frames around the ``conf.keyframe_refs`` keyframes each image matched best."""
+    first to ``conf.keyframes`` posed frames spread evenly over each model, then to the
+    ``conf.keyframe_span`` posed frames nearest each of the ``conf.keyframe_refs`` keyframes
+    it matched best (a count, not a stretch of the clip: the cost does not grow with the
+    clip's length)."""
     frames = frame_images(db_path)
     keyframes = [fn for fn in _keyframes(poses, conf.keyframes) if fn in frames]
     match_pairs(db_path, [(r, frames[k][1]) for r in names for k in keyframes], conf)
     posed = np.array([int(f) for f in poses.frame_numbers[poses.posed] if int(f) in frames])
     if len(keyframes) < 2 or not len(posed):
         return
-    radius = max(1, int(np.ceil(np.median(np.diff(sorted(keyframes))))))
     ids = image_ids_by_name(db_path)
     with open_database(db_path) as db:
         pair_ids, counts = db.read_two_view_geometry_num_inliers()
@@ -131,6 +175,6 @@ def match_to_keyframes(
         )
         for j in np.argsort(-scores, kind="stable")[: conf.keyframe_refs]:
             if scores[j] > 0:
-                near = posed[np.abs(posed - keyframes[j]) <= radius]
-                pairs.extend((r, frames[int(f)][1]) for f in near)
+                near = posed[np.argsort(np.abs(posed - keyframes[j]), kind="stable")]
+                pairs.extend((r, frames[int(f)][1]) for f in near[: conf.keyframe_span])
     match_pairs(db_path, sorted(set(pairs)), conf)

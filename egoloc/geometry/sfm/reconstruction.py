@@ -11,16 +11,18 @@ It chains small steps, each a helper of its own:
    the mapper refines);
 3. :func:`~egoloc.geometry.sfm.matching.match_sequential`: each frame against its
    ``overlap`` successors (plus quadratic steps), with loop detection when a vocabulary tree
-   is given;
+   is given; or, with ``map_every`` k > 1, the map frames (one in each run of k, the one
+   with most keypoints: :func:`~egoloc.geometry.sfm.matching.choose_map_frames`) so among
+   themselves and every other frame with its ``map_neighbors`` nearest map frames
+   (:func:`~egoloc.geometry.sfm.matching.map_frame_pairs`);
 4. :func:`~egoloc.geometry.sfm.mapping.run_mapping`: COLMAP's incremental mapper (the
-   paper's settings) or the global mapper, every model kept, on every frame (or every
-   ``map_every``-th: a faster map, the others localised);
+   paper's settings) or the global mapper, every model kept, on the map frames;
 5. :func:`~egoloc.geometry.sfm.mapping.merge_models`: models that share registered frames
    are aligned into the largest one; the others stay separate, told apart by ``model_id``;
 6. :func:`~egoloc.geometry.sfm.localization.localize_unregistered`: frames the mapper left
-   out are matched to their nearest posed frames and, wherever they may be looking, to
-   keyframes of the whole clip (:func:`~egoloc.geometry.sfm.matching.match_to_keyframes`),
-   then posed against the map.
+   out are posed against the map through their matches with the nearest posed frames; those
+   it cannot place so are matched, wherever they may be looking, to keyframes of the whole
+   clip (:func:`~egoloc.geometry.sfm.matching.match_to_keyframes`) and tried again.
 
 Resuming: ``work_dir/state.json`` (:class:`~egoloc.geometry.sfm.steps.StepLog`) records each
 step done with the hash of the settings it used. Other frames, intrinsics or feature settings
@@ -49,7 +51,9 @@ from egoloc.geometry.sfm.database import (
     database_intact,
     frame_image_ids,
     frame_items,
+    frame_number,
     image_size,
+    keypoint_counts,
     link_images,
     open_database,
     remove_database,
@@ -58,7 +62,12 @@ from egoloc.geometry.sfm.database import (
 from egoloc.geometry.sfm.features import extract_features, initial_camera
 from egoloc.geometry.sfm.localization import localize_unregistered
 from egoloc.geometry.sfm.mapping import load_models, merge_models, run_mapping
-from egoloc.geometry.sfm.matching import match_sequential
+from egoloc.geometry.sfm.matching import (
+    choose_map_frames,
+    map_frame_pairs,
+    match_pairs,
+    match_sequential,
+)
 from egoloc.geometry.sfm.record import ClipPoses, assemble_poses, posed_frames
 from egoloc.geometry.sfm.steps import StepLog
 from egoloc.utils.io import settings_hash
@@ -145,17 +154,23 @@ def reconstruct(
             )
         steps.mark("features", time.perf_counter() - t)
     timings["features"] = steps.seconds("features")
+    ordered = sorted(names)  # frame names carry their numbers: time order
+    map_names = ordered
+    if conf.map_every > 1:
+        map_names = choose_map_frames(ordered, keypoint_counts(db_path, ordered), conf.map_every)
     if not steps.done("matching", mapping_key):
         t = time.perf_counter()
         with writing_database(db_path):
-            match_sequential(db_path, conf)
+            if conf.map_every > 1:
+                match_pairs(db_path, map_frame_pairs(ordered, map_names, conf), conf)
+            else:
+                match_sequential(db_path, conf)
         steps.mark("matching", time.perf_counter() - t, mapping_key)
     timings["matching"] = steps.seconds("matching")
     if not steps.done("mapping", mapping_key):
         t = time.perf_counter()
-        keyframes = [n for i, n in enumerate(sorted(names)) if i % conf.map_every == 0]
         run_mapping(
-            db_path, image_dir, keyframes, models_dir, conf, refine_intrinsics=camera is None
+            db_path, image_dir, map_names, models_dir, conf, refine_intrinsics=camera is None
         )
         steps.mark("mapping", time.perf_counter() - t, mapping_key)
     timings["mapping"] = steps.seconds("mapping")
@@ -190,8 +205,11 @@ def reconstruct(
     }
     if conf.localize:
         t = time.perf_counter()
+        # the frames left out of the map were matched with their nearest map frames already
+        left_out = (frame_number(n) for n in set(ordered) - set(map_names))
+        matched = {fn for fn in left_out if fn is not None}
         with writing_database(db_path):  # its matches to the map are kept for a rerun
-            poses, report["localization"] = localize_unregistered(poses, db_path, conf)
+            poses, report["localization"] = localize_unregistered(poses, db_path, conf, matched)
         timings["localization"] = time.perf_counter() - t
     return dataclasses.replace(
         poses, timings=timings, report=report, settings_hash=settings_hash(key, mapping_key)
