@@ -8,6 +8,8 @@ pipeline:
     camera_model: RADIAL_FISHEYE
     overlap: 10
     mapper: incremental
+    map_every: 1        # the mapper sees every frame, however long the clip
+    first_octave: -1    # COLMAP's SIFT (the image doubled first)
     abs_pose_min_num_inliers: 15
     init_min_tri_angle: 12.0
     abs_pose_min_inlier_ratio: 0.2

@@ -128,7 +128,7 @@ def calibrate(
     """
     work_dir = Path(work_dir)
     frames = sorted((int(fn), Path(p)) for fn, p in frames)
-    calib_conf = dataclasses.replace(conf, localize=False)
+    calib_conf = dataclasses.replace(conf, localize=False, map_every=1)  # its few frames all mapped
     key = calib_conf.fingerprint([(fn, str(p)) for fn, p in frames])
     cache = work_dir / CALIBRATION_JSON
     if cache.is_file():

@@ -62,6 +62,7 @@ def pose_clip(
         The clip's poses (also saved in ``work_dir``); check ``failure`` and ``registered``.
     """
     work_dir = Path(work_dir)
+    conf = conf.for_clip(len(frames))
     key = conf.fingerprint(
         None if camera is None else camera.to_dict(),
         sorted((int(fn), str(p)) for fn, p in frames),

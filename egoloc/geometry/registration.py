@@ -236,6 +236,7 @@ def register(
         ``failure`` saying why. ``report["registration"]`` lists every rendering's outcome.
     """
     t = time.perf_counter()
+    conf = conf.for_clip(len(poses.frame_numbers))  # the clip's features: the same SIFT
     work_dir = Path(work_dir)
     db_path = work_dir / "database.db"
     items, missing = _rendering_items(renderings)

@@ -350,6 +350,19 @@ def test_map_frames_are_the_sharpest_of_each_run_and_the_others_meet_their_neare
     assert others[names[8]] == [names[6], names[9]]
 
 
+def test_settings_left_to_the_clip_length_are_decided_by_it() -> None:
+    conf = SfMConfig(map_frames=600)
+    short = conf.for_clip(600)
+    assert (short.map_every, short.first_octave) == (1, -1)  # COLMAP's way, every frame mapped
+    long = conf.for_clip(2400)
+    assert (long.map_every, long.first_octave) == (4, 0)
+    assert conf.for_clip(601).map_every == 2  # ceil(601 / 600)
+    assert long.for_clip(300) == long  # decided once: a subset keeps the clip's settings
+    paper = SfMConfig(map_every=1, first_octave=-1).for_clip(2400)
+    assert (paper.map_every, paper.first_octave) == (1, -1)
+    assert conf.fingerprint("frames") != long.fingerprint("frames")
+
+
 def test_config_refuses_map_frames_with_loop_detection() -> None:
     with pytest.raises(InputError, match="map_every"):
         SfMConfig(map_every=3, vocab_tree_path="tree.bin")

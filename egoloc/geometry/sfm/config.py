@@ -43,6 +43,7 @@ _STEP_SETTINGS: dict[str, tuple[str, ...]] = {
         "min_model_size",
         "map_every",
         "map_neighbors",
+        "map_frames",
         "seed",
     ),
 }
@@ -70,8 +71,8 @@ class SfMConfig:
     max_num_features: int = 8192
     peak_threshold: float = 0.003  # SIFT contrast threshold (COLMAP: 0.0067); more in blur
     # SIFT's first octave: -1 (COLMAP's) doubles the image first, for fine detail; 0 starts at
-    # full size: about 4x faster and 4x fewer keypoints
-    first_octave: int = -1
+    # full size: about 4x faster and 4x fewer keypoints; None: by the clip's length (for_clip)
+    first_octave: int | None = None
     # matching
     overlap: int = 10
     quadratic_overlap: bool = True
@@ -90,9 +91,10 @@ class SfMConfig:
     min_model_size: int = 10
     # the mapper sees one frame in each run of map_every (the one with most keypoints), matched
     # with the others it sees; every other frame is matched with its map_neighbors nearest map
-    # frames and localised against the map
-    map_every: int = 1
+    # frames and localised against the map; None: by the clip's length (for_clip)
+    map_every: int | None = None
     map_neighbors: int = 4
+    map_frames: int = 600  # a clip longer than this is posed as a long one (for_clip)
     # localisation of unregistered frames
     localize: bool = True
     loc_neighbors: int = 10  # nearest posed frames each unposed frame is matched against
@@ -123,9 +125,13 @@ class SfMConfig:
         require_one_of("SfMConfig", "camera_model", tuple(MODELS), self.camera_model)
         if self.mapper not in ("incremental", "global"):
             raise InputError("SfMConfig", "mapper", '"incremental" or "global"', self.mapper)
-        if self.map_every < 1:
-            raise InputError("SfMConfig", "map_every", "a positive integer", self.map_every)
-        if self.map_every > 1 and self.vocab_tree_path:
+        if self.map_every is not None and self.map_every < 1:
+            raise InputError(
+                "SfMConfig", "map_every", "a positive integer or null (by length)", self.map_every
+            )
+        if self.map_frames < 1:
+            raise InputError("SfMConfig", "map_frames", "a positive integer", self.map_frames)
+        if (self.map_every or 1) > 1 and self.vocab_tree_path:
             raise InputError(
                 "SfMConfig", "map_every", "1 with loop detection (vocab_tree_path)", self.map_every
             )
@@ -138,6 +144,20 @@ class SfMConfig:
                 "at least 3 (a Sim3 needs three)",
                 self.reg_min_renderings,
             )
+
+    def for_clip(self, frames: int) -> SfMConfig:
+        """These settings with the ones left to the clip's length (``None``) decided: a clip
+        of up to ``map_frames`` frames is mapped whole (``map_every`` 1) with SIFT from the
+        doubled image (``first_octave`` -1, COLMAP's); a longer one is mapped on one frame in
+        ``ceil(frames / map_frames)``, the rest localised, with SIFT from the full-size image
+        (``first_octave`` 0), so its cost grows about as the clip does (``map_every`` 1 and
+        ``first_octave`` -1 throughout are the paper's way, whatever the length)."""
+        long = frames > self.map_frames
+        return dataclasses.replace(
+            self,
+            map_every=self.map_every or (-(-frames // self.map_frames) if long else 1),
+            first_octave=(0 if long else -1) if self.first_octave is None else self.first_octave,
+        )
 
     @property
     def threads(self) -> int:

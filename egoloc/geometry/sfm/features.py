@@ -42,6 +42,8 @@ def extract_features(
             is always used as a prior: COLMAP verifies fisheye pairs only through an essential
             matrix on the rays (without one, every pair fails verification).
     """
+    if conf.first_octave is None:
+        raise ValueError("extract_features: settings not decided for the clip (SfMConfig.for_clip)")
     cam = camera.to_colmap()
     cam.has_prior_focal_length = prior_focal or cam.is_perspective_fisheye()
     with open_database(db_path) as db:

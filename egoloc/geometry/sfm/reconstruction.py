@@ -118,6 +118,7 @@ def reconstruct(
     items = frame_items(frames)
     if not items:
         raise SfMFailure("the clip has no frames")
+    conf = conf.for_clip(len(items))
     frame_numbers = np.array(sorted(int(fn) for fn, _ in frames), dtype=np.int64)
     key = conf.fingerprint(
         None if camera is None else camera.to_dict(),
@@ -155,13 +156,14 @@ def reconstruct(
         steps.mark("features", time.perf_counter() - t)
     timings["features"] = steps.seconds("features")
     ordered = sorted(names)  # frame names carry their numbers: time order
+    every = conf.map_every or 1  # decided by for_clip
     map_names = ordered
-    if conf.map_every > 1:
-        map_names = choose_map_frames(ordered, keypoint_counts(db_path, ordered), conf.map_every)
+    if every > 1:
+        map_names = choose_map_frames(ordered, keypoint_counts(db_path, ordered), every)
     if not steps.done("matching", mapping_key):
         t = time.perf_counter()
         with writing_database(db_path):
-            if conf.map_every > 1:
+            if every > 1:
                 match_pairs(db_path, map_frame_pairs(ordered, map_names, conf), conf)
             else:
                 match_sequential(db_path, conf)
