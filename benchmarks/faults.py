@@ -29,9 +29,9 @@
    resumed run is identical when its ``predictions.json`` / ``answer.json`` numbers equal the
    uninterrupted run's to the last bit (the pipeline is deterministic: SfM seeded and on one
    thread, the random model's weights saved); a moment after which the run had already ended
-   is counted in ``kills_missed``, not as a kill; ``kills_read_partial`` counts the runs
-   after which a final (non-temporary) file could not be read strictly, or whose rerun logged
-   an unreadable file or crashed.
+   is counted in ``kills_missed``, not as a kill, and drawn again within that run's duration;
+   ``kills_read_partial`` counts the runs after which a final (non-temporary) file could not
+   be read strictly, or whose rerun logged an unreadable file or crashed.
    ``train.py fit`` (the tiny model on the tiny world, a checkpoint every 2 steps) is killed
    the same way and resumed with ``--ckpt_path last.ckpt`` (from scratch when it was killed
    before its first checkpoint); it is identical when it ends at the same step. Its weights
@@ -858,6 +858,7 @@ LAST_CKPT = "checkpoints/last.ckpt"
 # which threads finish changes the sums); with one thread and its seed SfM is
 SFM_ONE_THREAD = ["--pipeline.sfm.num_threads", "1"]
 TRAIN_STEPS = 12
+MISSED_REDRAWS = 3  # a moment after the run's end is drawn again, up to this many times
 
 
 def _train_config(path: Path, world: Path) -> Path:
@@ -928,21 +929,28 @@ def run_kills(count: int, rng: random.Random, work: Path, world: Path, model: Pa
         # (0.9 of it: a run a little faster than its reference is still killed)
         at = (slot + rng.random()) / slots * 0.9 * sum(seconds)
         out = work / "kills" / f"{job['name']}-{n:03d}"
-        fresh(out, job)
         logs = out.parent / f"{out.name}"
-        stage, elapsed = "none", 0.0
-        for i, argv in enumerate(job["commands"]):
-            left = at - elapsed
-            r = run_command([a.format(out=out) for a in argv], Path(f"{logs}-kill{i}.log"), left)
-            elapsed += r["seconds"]
-            if r["killed"]:
-                stage = f"{Path(argv[1]).name if argv[1] != '-m' else argv[3]}:" + _stage_at_kill(
-                    r["log"]
-                )
+        stage = "none"
+        for _ in range(MISSED_REDRAWS + 1):
+            fresh(out, job)
+            elapsed = 0.0
+            for i, argv in enumerate(job["commands"]):
+                left = at - elapsed
+                argv = [a.format(out=out) for a in argv]
+                r = run_command(argv, Path(f"{logs}-kill{i}.log"), left)
+                elapsed += r["seconds"]
+                if r["killed"]:
+                    name = Path(argv[1]).name if argv[1] != "-m" else argv[3]
+                    stage = f"{name}:" + _stage_at_kill(r["log"])
+                    break
+            if stage != "none":
                 break
-        if stage == "none":  # it ended before the moment came: not a kill
+            # it ended before the moment came (this run was faster than its reference): not a
+            # kill; the moment is drawn again within this run's duration
             tally.by_target.setdefault(f"kill:{job['name']}", Counter())["missed"] += 1
             tally.counts["kills_missed"] += 1
+            at = rng.random() * 0.9 * elapsed
+        if stage == "none":
             shutil.rmtree(out, ignore_errors=True)
             continue
         partial = _strict_check(out)

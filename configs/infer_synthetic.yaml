@@ -4,14 +4,14 @@ pipeline:
   sfm:
     camera_model: RADIAL_FISHEYE
     overlap: 10
-    mapper: incremental
+    mapper: null        # incremental up to map_frames frames, global beyond
     abs_pose_min_num_inliers: 15
     init_min_tri_angle: 12.0
     abs_pose_min_inlier_ratio: 0.2
     ba_global_max_num_iterations: 30
     map_frames: 600     # up to 600 frames: every frame mapped, COLMAP's SIFT; a longer clip:
-    map_every: null     #   one frame in ceil(frames / 600) mapped, the rest localised,
-    first_octave: null  #   SIFT from the full-size image (map_every / first_octave decide)
+    map_every: null     #   one frame in ceil(frames / 600) mapped (global mapper), the rest
+    first_octave: null  #   localised, SIFT from the full-size image
     localize: true
   peaks:
     median_kernel: 5

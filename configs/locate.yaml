@@ -8,7 +8,7 @@ pipeline:
   sfm:
     camera_model: RADIAL_FISHEYE   # self-calibrated unless --intrinsics gives the camera
     overlap: 10
-    mapper: incremental
+    mapper: null                   # incremental up to 600 frames; a longer video: global
     localize: true
   peaks:
     median_kernel: 5

@@ -29,7 +29,9 @@ from typing import Any
 
 from tqdm.auto import tqdm
 
+from egoloc.data.ego4d.fields import require_finite
 from egoloc.data.ego4d.intrinsics import load_intrinsics
+from egoloc.data.ego4d.mapping import load_mapping
 from egoloc.data.ego4d.records import ClipInfo
 from egoloc.data.ego4d.vq2d import VQ2DFile, load_vq2d
 from egoloc.data.ego4d.vq3d import VQ3DFile, load_vq3d
@@ -368,17 +370,20 @@ def prepare(opts: PrepareOptions) -> Prepared:
     result.failed |= {o.clip_uid: o.error for o in result.outcomes if o.error}
     keep = complete_clips(frames_root) & set(vq2d.clips)
     result.ready = sorted(keep)
+    require_finite(vq2d.raw, vq2d_path)  # what the loader does not read is copied as it is
     write_json(out / "vq2d.json", cut_to_clips(vq2d.raw, keep))
     files: dict[str, Any] = {"vq2d": str(vq2d_path)}
     manifest_args: dict[str, Any] = {}
     if vq3d is not None and vq3d.path is not None:
         name = "vq3d_template.json" if opts.split == "test" else "vq3d.json"
+        require_finite(vq3d.raw, vq3d.path)
         write_json(out / name, cut_to_clips(vq3d.raw, keep))
         manifest_args["template" if opts.split == "test" else "vq3d"] = out / name
         files["vq3d"] = str(vq3d.path)
         scans = {q.scan_uid for q in vq3d.queries if q.key.clip_uid in keep}
         manifest_args["renderings"] = _copy_renderings(side["renderings"], scans, out, notes)
     if side.get("mapping") and side["mapping"].path is not None:
+        load_mapping(side["mapping"].path)  # a bad file is refused here, named, not copied
         write_json(out / "mapping.json", cut_mapping(read_json(side["mapping"].path), keep))
         manifest_args["mapping"] = out / "mapping.json"
     if side.get("intrinsics") and side["intrinsics"].path is not None:

@@ -353,13 +353,13 @@ def test_map_frames_are_the_sharpest_of_each_run_and_the_others_meet_their_neare
 def test_settings_left_to_the_clip_length_are_decided_by_it() -> None:
     conf = SfMConfig(map_frames=600)
     short = conf.for_clip(600)
-    assert (short.map_every, short.first_octave) == (1, -1)  # COLMAP's way, every frame mapped
+    assert (short.map_every, short.first_octave, short.mapper) == (1, -1, "incremental")
     long = conf.for_clip(2400)
-    assert (long.map_every, long.first_octave) == (4, 0)
+    assert (long.map_every, long.first_octave, long.mapper) == (4, 0, "global")
     assert conf.for_clip(601).map_every == 2  # ceil(601 / 600)
     assert long.for_clip(300) == long  # decided once: a subset keeps the clip's settings
-    paper = SfMConfig(map_every=1, first_octave=-1).for_clip(2400)
-    assert (paper.map_every, paper.first_octave) == (1, -1)
+    paper = SfMConfig(map_every=1, first_octave=-1, mapper="incremental").for_clip(2400)
+    assert (paper.map_every, paper.first_octave, paper.mapper) == (1, -1, "incremental")
     assert conf.fingerprint("frames") != long.fingerprint("frames")
 
 

@@ -176,6 +176,29 @@ def test_annotation_file_of_another_split(download, tmp_path):
         run(download, tmp_path / "ds")
 
 
+def test_nan_in_a_field_the_loader_does_not_read_is_named_not_copied(download, tmp_path):
+    """Found by benchmarks/faults.py: the loader skips a "description", the copy written of it
+    ended in "Out of range float values are not JSON compliant"."""
+    data = download.vq2d()
+    data["videos"][0]["clips"][0]["description"] = float("nan")
+    download.write_vq2d(data)
+    with pytest.raises(
+        InputError, match=r"vq_val.json: videos\[0\]\.clips\[0\]\.description: expected a finite"
+    ):
+        run(download, tmp_path / "ds")
+
+
+def test_a_malformed_mapping_is_refused_naming_it(download, tmp_path):
+    """Found by benchmarks/faults.py: a clip entry of the wrong type was an AttributeError."""
+    path = download.egoloc / "metadata" / "mapping_vq2d_to_vq3d_queries_annotations_val.json"
+    mapping = json.loads(path.read_text())
+    video = next(iter(mapping))
+    mapping[video][next(iter(mapping[video]))] = 7
+    path.write_text(json.dumps(mapping))
+    with pytest.raises(InputError, match=rf"{path.name}: .*expected an object keyed by annotation"):
+        run(download, tmp_path / "ds")
+
+
 def test_clip_uid_absent_from_the_download(download, tmp_path):
     result = run(download, tmp_path / "ds", clips=(CLIP_A1, "00000000-0000-0000-0000-000000000000"))
     assert (

@@ -78,6 +78,21 @@ def as_float(value: Any, source: PathLike, field: str, positive: bool = False) -
     return float(value)
 
 
+def require_finite(value: Any, source: PathLike, field: str = "") -> None:
+    """Raise an InputError at the first number in a JSON tree that is NaN or infinite (Python's
+    reader accepts them, JSON has none: a file written from it could not be read elsewhere)."""
+    if isinstance(value, float) and not math.isfinite(value):
+        raise InputError(
+            source, field or None, "a finite number (JSON has no NaN or infinity)", value
+        )
+    if isinstance(value, dict):
+        for key, item in value.items():
+            require_finite(item, source, field_path(field, str(key)))
+    elif isinstance(value, list):
+        for i, item in enumerate(value):
+            require_finite(item, source, field_path(field, i))
+
+
 MAX_COORDINATE_M = 1e6
 """The largest coordinate (metres) a 3D box or a prediction may hold: no scan is a thousand
 kilometres wide, and the metric's distances of larger finite numbers overflow (1e308 squared

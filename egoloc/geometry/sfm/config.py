@@ -83,7 +83,7 @@ class SfMConfig:
     # fast turns but can corrupt the map where a pair is fitted by a homography (rotation)
     guided_matching: bool = False
     # mapping
-    mapper: str = "incremental"  # or "global"
+    mapper: str | None = None  # "incremental" or "global"; None: by the clip's length (for_clip)
     abs_pose_min_num_inliers: int = 15
     init_min_tri_angle: float = 12.0
     abs_pose_min_inlier_ratio: float = 0.2
@@ -123,7 +123,7 @@ class SfMConfig:
 
     def __post_init__(self) -> None:
         require_one_of("SfMConfig", "camera_model", tuple(MODELS), self.camera_model)
-        if self.mapper not in ("incremental", "global"):
+        if self.mapper not in ("incremental", "global", None):
             raise InputError("SfMConfig", "mapper", '"incremental" or "global"', self.mapper)
         if self.map_every is not None and self.map_every < 1:
             raise InputError(
@@ -147,16 +147,18 @@ class SfMConfig:
 
     def for_clip(self, frames: int) -> SfMConfig:
         """These settings with the ones left to the clip's length (``None``) decided: a clip
-        of up to ``map_frames`` frames is mapped whole (``map_every`` 1) with SIFT from the
-        doubled image (``first_octave`` -1, COLMAP's); a longer one is mapped on one frame in
-        ``ceil(frames / map_frames)``, the rest localised, with SIFT from the full-size image
-        (``first_octave`` 0), so its cost grows about as the clip does (``map_every`` 1 and
-        ``first_octave`` -1 throughout are the paper's way, whatever the length)."""
+        of up to ``map_frames`` frames is mapped whole (``map_every`` 1) by the incremental
+        mapper with SIFT from the doubled image (``first_octave`` -1, COLMAP's); a longer one
+        is mapped on one frame in ``ceil(frames / map_frames)`` by the global mapper, the rest
+        localised, with SIFT from the full-size image (``first_octave`` 0), so its cost grows
+        about as the clip does (``map_every`` 1, ``first_octave`` -1 and the incremental mapper
+        throughout are the paper's way, whatever the length)."""
         long = frames > self.map_frames
         return dataclasses.replace(
             self,
             map_every=self.map_every or (-(-frames // self.map_frames) if long else 1),
             first_octave=(0 if long else -1) if self.first_octave is None else self.first_octave,
+            mapper=self.mapper or ("global" if long else "incremental"),
         )
 
     @property
