@@ -49,7 +49,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import functools
-import hashlib
 import io
 import json
 import logging
@@ -603,10 +602,10 @@ def cache_targets(run_out: Path, work: Path) -> list[dict[str, Any]]:
         return None if state == {"key": key, "done": {}} else state  # afresh: recomputed
 
     def database(d: Path) -> Any:
-        from egoloc.geometry.sfm.database import database_intact
+        from egoloc.geometry.sfm.database import database_digest, database_intact
 
         path = d / "database.db"
-        return hashlib.sha1(path.read_bytes()).hexdigest() if database_intact(path) else None
+        return database_digest(path) if database_intact(path) else None
 
     def merged(d: Path) -> Any:
         predictions, clips, missing = merge_shards(d, 1)

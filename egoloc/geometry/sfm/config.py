@@ -124,7 +124,9 @@ class SfMConfig:
     def __post_init__(self) -> None:
         require_one_of("SfMConfig", "camera_model", tuple(MODELS), self.camera_model)
         if self.mapper not in ("incremental", "global", None):
-            raise InputError("SfMConfig", "mapper", '"incremental" or "global"', self.mapper)
+            raise InputError(
+                "SfMConfig", "mapper", '"incremental", "global" or null (by length)', self.mapper
+            )
         if self.map_every is not None and self.map_every < 1:
             raise InputError(
                 "SfMConfig", "map_every", "a positive integer or null (by length)", self.map_every

@@ -81,7 +81,8 @@ def _seal_path(path: Path) -> Path:
     return path.with_name(path.name + SEAL_SUFFIX)
 
 
-def _digest(path: Path) -> str:
+def database_digest(path: Path) -> str:
+    """The SHA-1 of the file at ``path`` (what the seal records), hex."""
     digest = hashlib.sha1()
     with open(path, "rb") as f:
         while block := f.read(1 << 22):
@@ -100,7 +101,7 @@ def writing_database(path: Path) -> Iterator[None]:
     then, once the block ended without an error, holds the digest of what was written."""
     _write_seal(path, _WRITING)
     yield
-    _write_seal(path, _digest(path))
+    _write_seal(path, database_digest(path))
 
 
 def database_intact(path: Path) -> bool:
@@ -113,7 +114,7 @@ def database_intact(path: Path) -> bool:
         seal = _seal_path(path).read_text().strip()
     except (OSError, UnicodeDecodeError):
         return False
-    return seal == _WRITING or seal == _digest(path)
+    return seal == _WRITING or seal == database_digest(path)
 
 
 def remove_database(path: Path) -> None:
