@@ -3,7 +3,10 @@ configuration and of one faithful to the paper, and the time per clip of each st
 default given the true response track and its boxes (``true_2d``, an oracle of the 2D stage:
 what poses, depth and aggregation reach on their own), and one row per part of the clip-level
 decision (``per_frame``: the peak windows it replaces; ``consensus``: the 3D consensus without
-the visual crop's place; ``default`` adds it; ``no_triangulate``/``triangulate`` and
+the visual crop's place; ``default`` adds it; ``no_appearance``: the candidates weighed by
+the head's score alone, not its colour agreement with the crop; ``no_crop_colour``: the crop's
+place not checked in colour before the query frame; ``support_all``: a place's support summed
+over all its frames, not its best few; ``no_triangulate``/``triangulate`` and
 ``expansion``/``no_expansion``: the default with the triangulation of depthless candidates, or
 the clip as extra queries, switched). ``decision_s_per_clip`` gives each row's decision time:
 the cost of the expansion's second pass.
@@ -108,7 +111,19 @@ def main(argv: list[str] | None = None) -> int:
             default, consensus=dataclasses.replace(default.consensus, enabled=False)
         ),
         "consensus": dataclasses.replace(
-            default, consensus=dataclasses.replace(default.consensus, crop_radius=0.0)
+            default,
+            consensus=dataclasses.replace(default.consensus, crop_radius=0.0, crop_colour=0.0),
+        ),
+        # the colour parts: the candidates weighed by the head alone, the crop's place not
+        # checked in colour, a place's support summed over all its frames
+        "no_appearance": dataclasses.replace(
+            default, consensus=dataclasses.replace(decided, appearance=0.0)
+        ),
+        "no_crop_colour": dataclasses.replace(
+            default, consensus=dataclasses.replace(decided, crop_colour=0.0)
+        ),
+        "support_all": dataclasses.replace(
+            default, consensus=dataclasses.replace(decided, support_views=0)
         ),
         # each part of the default switched: triangulation of depthless candidates, the clip
         # as extra queries

@@ -31,6 +31,10 @@ pipeline:
     recency: 0.8        # the most recent place supported >= 0.8 x the best wins
     max_gap: 5
     crop_radius: 0.5    # the visual crop's own place recognises the object's cluster
+    appearance: 2.0     # a candidate weighs its head score x (colour agreement with the crop)^2
+    support_views: 2    # a place is chosen by its best 2 frame scores, not their sum over all
+    crop_colour: 0.5    # the crop's place counts as seen before the query frame when its views
+                        # there agree in colour >= 0.5 x as well as those after the crop's frame
   localization:
     method: backproject
     aggregation: weighted

@@ -11,7 +11,9 @@
 * ``decision``: the clip-level decision (:mod:`egoloc.stages.consensus`) part by part: the
   per-frame peak windows it replaces, the consensus alone (best supported, then most recent),
   and with the visual crop's place recognising the object's cluster (the default); then the
-  default without the triangulation of candidates that have no depth, and with the clip's
+  default without each of its colour parts (the candidates' colour agreement with the crop,
+  the colour check of the crop's place, the support of a place's best few frames), without
+  the triangulation of candidates that have no depth, and with the clip's
   confident views as extra visual queries for a second scoring pass (query expansion).
 
 The per-frame rows (``strategy``, ``aggregation``, ``window``) turn the clip-level decision off,
@@ -114,9 +116,15 @@ TABLES: dict[str, list[tuple[str, Variant]]] = {
     ],
     "decision": [
         ("per-frame peak windows (no clip decision)", _peaks()),
-        ("clip consensus, best supported", _consensus(crop_radius=0.0, recency=1.0)),
-        ("clip consensus, most recent supported", _consensus(crop_radius=0.0)),
+        (
+            "clip consensus, best supported",
+            _consensus(crop_radius=0.0, crop_colour=0.0, recency=1.0),
+        ),
+        ("clip consensus, most recent supported", _consensus(crop_radius=0.0, crop_colour=0.0)),
         ("clip consensus + the crop's place (default)", _consensus()),
+        ("default, candidates weighed by the head alone (no colour)", _consensus(appearance=0.0)),
+        ("default, the crop's place not checked in colour", _consensus(crop_colour=0.0)),
+        ("default, support summed over all frames", _consensus(support_views=0)),
         (
             f"default {_TOGGLE[_DECIDE.triangulate]} triangulating depthless candidates",
             _consensus(triangulate=not _DECIDE.triangulate),

@@ -33,6 +33,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from egoloc.data.annotations import Annotations, load_annotations
 from egoloc.data.ego4d.intrinsics import load_intrinsics
 from egoloc.data.ego4d.mapping import link_vq3d_to_vq2d
@@ -42,6 +44,7 @@ from egoloc.data.ego4d.renderings import load_renderings
 from egoloc.data.ego4d.vq2d import VQ2DFile, VQ2DQuery
 from egoloc.data.ego4d.vq3d import VQ3DFile
 from egoloc.data.frames import FrameSource
+from egoloc.data.images import scaled_box
 from egoloc.data.manifest import Manifest
 from egoloc.errors import EgolocError, InputError
 from egoloc.geometry.camera import Camera
@@ -50,6 +53,7 @@ from egoloc.geometry.consensus import ConsensusConfig
 from egoloc.geometry.registration import ReferenceRenderings
 from egoloc.geometry.sfm.config import SfMConfig
 from egoloc.geometry.sfm.record import ClipPoses
+from egoloc.retrieval.appearance import BoxAgreement, crop_agreement
 from egoloc.retrieval.expansion import query_expander
 from egoloc.retrieval.peaks import ORACLES, PeakConfig
 from egoloc.retrieval.redetect import box_scorer
@@ -386,7 +390,32 @@ def decide_query(
         read_image=reader,
         score_boxes=scorer,
         expand=expander,
+        agreement=_crop_colours(dataset, clip_uid, query, config.consensus.appearance_bins)
+        if config.consensus.appearance > 0 or config.consensus.crop_colour > 0
+        else None,
     )
+
+
+def _crop_colours(
+    dataset: Dataset, clip_uid: str, query: VQ2DQuery, bins: int
+) -> BoxAgreement | None:
+    """The colour agreement of the clip's boxes (original pixels) with the query's visual crop;
+    ``None`` when the crop's frame cannot be read or its box holds no pixel (the query's
+    response then says so already: :func:`egoloc.retrieval.scoring.prepare_query`)."""
+    read = functools.partial(dataset.frames.read, clip_uid)
+    vc = query.visual_crop
+    try:
+        image = read(vc.frame_number)
+        h, w = image.shape[:2]
+        return crop_agreement(
+            image,
+            scaled_box(vc, w, h),
+            read,
+            bins,
+            np.array([w / vc.original_width, h / vc.original_height] * 2),
+        )
+    except InputError:
+        return None
 
 
 def _known_camera(dataset: Dataset, scan: str, first_frame: Path) -> Camera | None:

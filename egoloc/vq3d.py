@@ -59,7 +59,8 @@ class LocalizationConfig:
             something else, and least squares then lands anywhere along the rays).
         triangulate_missing: with ``backproject``, when no view has a depth (small boxes
             often hold no SfM point), triangulate the views' box centres instead (with the
-            parallax and reprojection checks of ``triangulate``).
+            parallax and reprojection checks of ``triangulate``); failing that, the place where
+            the clip-level decision saw the object (:attr:`QueryResponse.place`), if any.
     """
 
     method: Literal["backproject", "triangulate"] = "backproject"
@@ -237,9 +238,11 @@ def localize_query(
             if not config.triangulate_missing:
                 return missing(why, frames, scores)
             found = triangulated()
-            if isinstance(found, str):
+            if isinstance(found, str) and response.place is None:
                 return missing(f"{why} ({found})", frames, scores)
-            world, points = found, np.zeros((0, 3))
+            # the clip-level decision's place: the point its views saw the object at
+            world = np.array(response.place) if isinstance(found, str) else found
+            points = np.zeros((0, 3))
     query = None if query_pose is None else to_camera_frame(world, query_pose)
     reason = None if query_pose is not None else "query frame has no pose"
     return QueryLocation(world, query, query_pose, units, tuple(frames), points, scores, reason)

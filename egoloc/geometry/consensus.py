@@ -13,8 +13,9 @@ that meet, and returns one :class:`Hypothesis` per place with its support: the s
 score of each distinct frame that sees it (one frame counts once, however many of its boxes
 fall there), how many distinct frames, how much of the clip's time they span, and the best
 score among them (agreement with the visual crop). :func:`choose_hypothesis` picks the answer:
-the most recently seen of the well-supported places (an object that was moved leaves an older
-cluster behind, and the question is where it was *last* seen). :func:`last_run` gives the
+the most recently seen of the well-supported places (:func:`choice_support`: the sum of a
+place's best few frame scores; an object that was moved leaves an older cluster behind, and
+the question is where it was *last* seen). :func:`last_run` gives the
 frames of the last sighting run of a hypothesis, the response track.
 
 Pure numpy/scipy: no images, no models; units are those of the points (metres once the clip
@@ -80,6 +81,22 @@ class ConsensusConfig:
         expansion_radius: a view's 3D point must lie this near the chosen place (metres): a
             look-alike elsewhere is refused however well it scores.
         expansion_combine: ``max`` or ``mean`` of a proposal's similarities to the crops.
+        appearance: a candidate's weight is the head's score times its colour agreement with
+            the visual crop to this power (:mod:`egoloc.retrieval.appearance`; 0: the head's
+            score alone). The head tells objects from background; colours tell the queried
+            object from others of another palette, which the head scores alike.
+        appearance_bins: levels a channel of the colour histograms.
+        support_views: a hypothesis' support for the choice is the sum of its best
+            ``support_views`` frame scores (0: of all its frames). Summing every frame favours
+            places in view for long (clutter gathers many weak views); a few views that agree
+            with the crop well are what sets the object apart.
+        crop_colour: a view of the crop's place before the query frame counts as a sighting
+            of the object there when its colour agreement with the crop is at least this
+            fraction of that of the views from the crop's own frame to ``redetect_window``
+            frames after it (the place with the object in it). With most views seeing it, the
+            place is the answer even when no candidate cluster formed there (a short track of
+            small boxes); with most of them not, the object was put there after the query
+            frame, and no cluster there is chosen (0: the crop's place is not checked).
     """
 
     enabled: bool = True
@@ -103,6 +120,10 @@ class ConsensusConfig:
     expansion_min_score: float = 0.5
     expansion_radius: float = 0.3
     expansion_combine: Literal["max", "mean"] = "max"
+    appearance: float = 2.0
+    appearance_bins: int = 8
+    support_views: int = 2
+    crop_colour: float = 0.5
 
     def __post_init__(self) -> None:
         checks = {
@@ -123,6 +144,10 @@ class ConsensusConfig:
             "expansion_min_score": 0 <= self.expansion_min_score <= 1,
             "expansion_radius": self.expansion_radius > 0,
             "expansion_combine": self.expansion_combine in ("max", "mean"),
+            "appearance": self.appearance >= 0,
+            "appearance_bins": 1 <= self.appearance_bins <= 256,
+            "support_views": self.support_views >= 0,
+            "crop_colour": 0 <= self.crop_colour <= 1,
         }
         expected = {
             "bandwidth": "a number > 0",
@@ -142,6 +167,10 @@ class ConsensusConfig:
             "expansion_min_score": "a number in [0, 1]",
             "expansion_radius": "a number > 0",
             "expansion_combine": "max or mean",
+            "appearance": "a number >= 0",
+            "appearance_bins": "an integer in [1, 256]",
+            "support_views": "an integer >= 0",
+            "crop_colour": "a number in [0, 1]",
         }
         for name, ok in checks.items():
             if not ok:
@@ -298,9 +327,17 @@ def choose_hypothesis(hypotheses: list[Hypothesis], config: ConsensusConfig) -> 
     eligible = [h for h in hypotheses if eligible_hypothesis(h, config)]
     if not eligible:
         return None
-    best = max(h.support for h in eligible)
-    strong = [h for h in eligible if h.support >= config.recency * best]
-    return max(strong, key=lambda h: (h.last_frame, h.support))
+    best = max(choice_support(h, config) for h in eligible)
+    strong = [h for h in eligible if choice_support(h, config) >= config.recency * best]
+    return max(strong, key=lambda h: (h.last_frame, choice_support(h, config)))
+
+
+def choice_support(hypothesis: Hypothesis, config: ConsensusConfig) -> float:
+    """The support a hypothesis is chosen by: the sum of its best ``support_views`` frame
+    scores (all of them when 0, i.e. ``hypothesis.support``)."""
+    if config.support_views <= 0:
+        return hypothesis.support
+    return float(np.sort(hypothesis.frame_scores)[::-1][: config.support_views].sum())
 
 
 def eligible_hypothesis(hypothesis: Hypothesis, config: ConsensusConfig) -> bool:

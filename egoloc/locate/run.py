@@ -76,6 +76,7 @@ from egoloc.report.recording import (
     check_recording_target,
     write_recording,
 )
+from egoloc.retrieval.appearance import crop_agreement
 from egoloc.retrieval.result import QueryResponse, select_responses
 from egoloc.retrieval.scoring import score_clip
 from egoloc.stages.consensus import ClipDecision, decide, scene_units_per_metre
@@ -245,17 +246,32 @@ def _decide(
     response: QueryResponse,
     poses: ClipPoses,
     clip: DecodedVideo,
+    photo: np.ndarray,
     models: Models,
     scale: float | None,
     config: LocateConfig,
 ) -> ClipDecision:
     """The clip-level decision on the photo's candidates (the photo is no frame of the clip,
-    so no crop place helps); distances in metres need the metric scale, else the scene's own
-    (:func:`egoloc.stages.consensus.scene_units_per_metre`)."""
+    so no crop place helps; its colours weigh the candidates); distances in metres need the
+    metric scale, else the scene's own (:func:`egoloc.stages.consensus.scene_units_per_metre`)."""
     conf = config.pipeline
     depth, reader = query_depth(conf.localization, poses, clip.read, models.depth)
     units = 1.0 / scale if scale else scene_units_per_metre(poses)
-    return decide(response, poses, depth, conf.consensus, read_image=reader, units_per_metre=units)
+    h, w = photo.shape[:2]
+    agreement = (
+        crop_agreement(photo, np.array([0.0, 0.0, w, h]), clip.read, conf.consensus.appearance_bins)
+        if conf.consensus.appearance > 0
+        else None
+    )
+    return decide(
+        response,
+        poses,
+        depth,
+        conf.consensus,
+        read_image=reader,
+        units_per_metre=units,
+        agreement=agreement,
+    )
 
 
 def _localize(
@@ -411,7 +427,7 @@ def _locate(
     decision = None
     if config.pipeline.decides_by_clip:
         with steps("decision"):
-            decision = _decide(response, poses, clip, models, scale, config)
+            decision = _decide(response, poses, clip, photo, models, scale, config)
             response = decision.response
     with steps("localisation"):
         location = None

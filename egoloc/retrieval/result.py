@@ -16,7 +16,8 @@ A :class:`VQ2DResult` is saved as one JSON file (``egoloc-vq2d-result``, version
           "boxes": [[x1, y1, x2, y2], null, ...],  # F top-1 boxes; null: the frame had no proposal
           "selected": [                   # the response frames, ascending frame
             {"frame": 87, "box": [x1, y1, x2, y2], "score": 0.93}
-          ]
+          ],
+          "place": [x, y, z]              # where the clip-level decision saw the object, or null
         }
       ]
     }
@@ -106,6 +107,9 @@ class QueryResponse:
         candidate_scores: ``(F, N)`` float32 their similarities (0 where no box).
         proposals: every proposal of the searched frames with its embedding, when the
             scoring kept them (``ScoringConfig.proposals``), else ``None``.
+        place: ``(3,)`` where the clip-level decision saw the object (its chosen place, world
+            frame of the clip's poses), the point localisation falls back to when none of the
+            selected frames has a depth; ``None`` for a per-frame selection.
     """
 
     clip_uid: str
@@ -121,6 +125,7 @@ class QueryResponse:
     candidate_boxes: np.ndarray | None = None
     candidate_scores: np.ndarray | None = None
     proposals: ClipProposals | None = field(default=None, repr=False, compare=False)
+    place: tuple[float, float, float] | None = None
 
     def __post_init__(self) -> None:
         frames = np.asarray(self.frames, dtype=np.int64).reshape(-1)
@@ -147,6 +152,11 @@ class QueryResponse:
             raise InputError(where, "scores", "finite scores in [0, 1]")
         if np.any(np.isnan(boxes).any(1) != np.isnan(boxes).all(1)):
             raise InputError(where, "boxes", "rows of four numbers or all NaN (no proposal)")
+        if self.place is not None:
+            place = tuple(float(v) for v in np.asarray(self.place, dtype=np.float64).reshape(-1))
+            if len(place) != 3 or not np.all(np.isfinite(place)):
+                raise InputError(where, "place", "three finite numbers or null", self.place)
+            object.__setattr__(self, "place", place)
         if (self.candidate_boxes is None) != (self.candidate_scores is None):
             raise InputError(where, "candidates", "both candidate boxes and scores, or neither")
         if self.candidate_boxes is not None and self.candidate_scores is not None:
@@ -267,6 +277,7 @@ class QueryResponse:
                 {"frame": s.frame, "box": [round(v, 2) for v in s.box], "score": round(s.score, 6)}
                 for s in self.selected
             ],
+            "place": None if self.place is None else [round(v, 4) for v in self.place],
         }
 
     @classmethod
@@ -312,6 +323,11 @@ class QueryResponse:
             )
         strategy = data.get("strategy")
         note = data.get("note")
+        place = data.get("place")
+        if place is not None and not (
+            isinstance(place, list) and len(place) == 3 and all(_is_number(v) for v in place)
+        ):
+            raise InputError(source, f"{where}.place", "[x, y, z] or null", place)
         try:
             return cls(
                 clip_uid=need(data, "clip_uid", str, "a clip uid (string)"),
@@ -324,6 +340,7 @@ class QueryResponse:
                 selected=selected,
                 strategy=None if strategy is None else str(strategy),
                 note=None if note is None else str(note),
+                place=None if place is None else (place[0], place[1], place[2]),
             )
         except InputError as e:
             raise InputError(source, f"{where}.{e.field}", e.expected, e.got) from None

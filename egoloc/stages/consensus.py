@@ -51,6 +51,7 @@ from egoloc.geometry.localize import backproject, box_center
 from egoloc.geometry.pose import invert_pose, transform_points
 from egoloc.geometry.sfm.record import ClipPoses
 from egoloc.geometry.triangulate import group_sightings
+from egoloc.retrieval.appearance import BoxAgreement
 from egoloc.retrieval.expansion import Expander
 from egoloc.retrieval.result import QueryResponse, SelectedFrame, box4
 
@@ -135,6 +136,7 @@ def lift_candidates(
     depth: DepthSource,
     config: ConsensusConfig,
     read_image: Callable[[int], np.ndarray] | None = None,
+    agreement: BoxAgreement | None = None,
 ) -> LiftedCandidates:
     """Lift a query's candidates scoring at least ``config.min_score`` to world points.
 
@@ -145,6 +147,10 @@ def lift_candidates(
         config: ``min_score``, ``relative_sigma`` and the triangulation of candidates without
             depth (``triangulate``, ``triangulate_px``, ``min_parallax_deg``, ``min_frames``).
         read_image: ``read_image(frame)`` for depth sources that need the image.
+        agreement: the candidates' colour agreement with the visual crop
+            (:func:`egoloc.retrieval.appearance.crop_agreement`); with ``config.appearance``
+            above 0, a lifted candidate's score is the head's times the agreement to that power
+            (``min_score`` still applies to the head's).
 
     Returns:
         The lifted candidates (those without a depth at the point triangulated from the
@@ -166,13 +172,17 @@ def lift_candidates(
             no_pose += int(keep.sum())
             continue
         image = read_image(frame) if read_image is not None else None
-        for c in np.flatnonzero(keep):
+        kept = np.flatnonzero(keep)
+        weights = scores[j, kept].astype(np.float64)
+        if agreement is not None and config.appearance > 0:
+            weights = weights * agreement(frame, boxes[j, kept]) ** config.appearance
+        for c, weight in zip(kept.tolist(), weights.tolist(), strict=True):
             est = depth.object_depth(frame, boxes[j, c], image)
             if est is None or not np.isfinite(est.depth) or est.depth <= 0:
-                depthless.append((frame, boxes[j, c], float(scores[j, c]), T))
+                depthless.append((frame, boxes[j, c], weight, T))
                 continue
             pts.append(backproject(box_center(boxes[j, c]), est.depth, camera, T))
-            sc.append(float(scores[j, c]))
+            sc.append(weight)
             fr.append(frame)
             bx.append(boxes[j, c])
             dp.append(float(est.depth))
@@ -274,6 +284,52 @@ def _project_box(
     return np.r_[uv - half, uv + half]
 
 
+def _crop_place_views(
+    frames: np.ndarray,
+    anchor: tuple[np.ndarray, np.ndarray],
+    poses: ClipPoses,
+    most: int | None = None,
+) -> tuple[list[int], list[np.ndarray]]:
+    """Of ``frames (F,)`` (up to ``most`` of them, spread; ``None``: all), those the crop's
+    place projects into, and its box in each."""
+    centre, extent = anchor
+    if most is not None:
+        frames = np.unique(
+            frames[np.linspace(0, frames.size - 1, min(most, frames.size)).astype(int)]
+        )
+    tries, boxes = [], []
+    for frame in frames.tolist():
+        box = _project_box(poses, frame, centre, extent)
+        if box is not None:
+            tries.append(frame)
+            boxes.append(box)
+    return tries, boxes
+
+
+def _place_hypothesis(
+    response: QueryResponse,
+    centre: np.ndarray,
+    tries: list[int],
+    boxes: list[np.ndarray],
+    scores: np.ndarray,
+    seen: np.ndarray,
+) -> tuple[Hypothesis, dict[int, np.ndarray]]:
+    """The crop's place as a hypothesis seen in the tried frames marked ``seen``, with their
+    scores, and the box of each of those frames."""
+    frames_seen = np.array(tries)[seen]
+    first = int(response.frames[0])
+    hypothesis = Hypothesis(
+        centre=centre,
+        members=np.zeros(0, dtype=np.int64),
+        frames=frames_seen,
+        frame_scores=scores[seen],
+        support=float(scores[seen].sum()),
+        span=float((frames_seen[-1] - frames_seen[0]) / max(response.query_frame - first, 1)),
+        best_score=float(scores[seen].max()),
+    )
+    return hypothesis, {f: b for f, b, ok in zip(tries, boxes, seen, strict=True) if ok}
+
+
 def _crop_place_seen(
     response: QueryResponse,
     anchor: tuple[np.ndarray, np.ndarray],
@@ -291,33 +347,55 @@ def _crop_place_seen(
     Returns:
         The hypothesis and the box of each of its frames, or ``None``.
     """
-    centre, extent = anchor
-    searched = response.frames
-    pick = searched[np.linspace(0, searched.size - 1, min(frames, searched.size)).astype(int)]
-    tries, boxes = [], []
-    for frame in np.unique(pick).tolist():
-        box = _project_box(poses, frame, centre, extent)
-        if box is not None:
-            tries.append(frame)
-            boxes.append(box)
+    tries, boxes = _crop_place_views(response.frames, anchor, poses, frames)
     if not tries:
         return None
     scores = np.array(score_boxes(tries, boxes))
     seen = scores >= config.redetect_min_score
     if seen.sum() < config.min_frames:
         return None
-    frames_seen = np.array(tries)[seen]
-    first = int(searched[0])
-    hypothesis = Hypothesis(
-        centre=centre,
-        members=np.zeros(0, dtype=np.int64),
-        frames=frames_seen,
-        frame_scores=scores[seen],
-        support=float(scores[seen].sum()),
-        span=float((frames_seen[-1] - frames_seen[0]) / max(response.query_frame - first, 1)),
-        best_score=float(scores[seen].max()),
-    )
-    return hypothesis, {f: b for f, b, ok in zip(tries, boxes, seen, strict=True) if ok}
+    return _place_hypothesis(response, anchor[0], tries, boxes, scores, seen)
+
+
+def _crop_place_colours(
+    response: QueryResponse,
+    anchor: tuple[np.ndarray, np.ndarray],
+    crop_frame: int,
+    poses: ClipPoses,
+    config: ConsensusConfig,
+    agreement: BoxAgreement,
+) -> tuple[bool, tuple[Hypothesis, dict[int, np.ndarray]] | None]:
+    """Was the object at the crop's place before the query frame? The place is projected into
+    the crop's own frame and the posed frames up to ``redetect_window`` after it, where the
+    object is, and into every searched frame it is in view of. A searched view sees the object
+    when its box agrees in colour with the crop at least ``crop_colour`` times as well as the
+    median of the views from the crop's frame on (the same place with the object in it: the
+    measure adapts to how far the object's colours stand out from what surrounds it). The
+    object was there when at least half of the searched views see it (an object put there
+    after the query frame leaves them showing the surface, or whatever stood there; a view now
+    and then is occluded).
+
+    Returns:
+        ``(looked, place)``: whether the test could be made (the place in view from the crop's
+        frame on and in a searched frame), and the place as a hypothesis with the box of
+        each frame seeing it (``None`` when not seen there).
+    """
+    posed = poses.frame_numbers[poses.posed]
+    near = posed[(posed >= crop_frame) & (posed <= crop_frame + config.redetect_window)]
+    ref_frames, ref_boxes = _crop_place_views(near, anchor, poses)
+    tries, boxes = _crop_place_views(response.frames, anchor, poses)
+    if not tries or not ref_frames:
+        return False, None
+
+    def colours(frames: list[int], boxes: list[np.ndarray]) -> np.ndarray:
+        return np.array([agreement(f, b[None])[0] for f, b in zip(frames, boxes, strict=True)])
+
+    reference = float(np.median(colours(ref_frames, ref_boxes)))
+    before = colours(tries, boxes)
+    seen = before >= config.crop_colour * reference
+    if not seen.any() or seen.mean() < 0.5:
+        return True, None
+    return True, _place_hypothesis(response, anchor[0], tries, boxes, before, seen)
 
 
 def empty_views(
@@ -457,7 +535,9 @@ def _at_crop_place(
         )
         if frame in run
     ]
-    out = dataclasses.replace(response, selected=selected, strategy="consensus")
+    out = dataclasses.replace(
+        response, selected=selected, strategy="consensus", place=tuple(hypothesis.centre)
+    )
     return ClipDecision(out, [*hyps, hypothesis], len(hyps), anchor, lifted)
 
 
@@ -472,6 +552,7 @@ def decide(
     units_per_metre: float = 1.0,
     score_boxes: BoxScorer | None = None,
     expand: Expander | None = None,
+    agreement: BoxAgreement | None = None,
 ) -> ClipDecision:
     """The clip-level decision for one query.
 
@@ -489,6 +570,8 @@ def decide(
             boxes (one ``(4,)`` box per frame), for ``config.redetect``.
         expand: the second scoring pass with the chosen place's views as extra queries
             (:func:`egoloc.retrieval.expansion.query_expander`), for ``config.expansion``.
+        agreement: the colour agreement of boxes with the visual crop, for
+            ``config.appearance`` (:func:`lift_candidates`).
 
     Returns:
         The decision; its ``response`` has ``strategy="consensus"`` and the selected frames
@@ -509,6 +592,7 @@ def decide(
         crop=crop,
         read_image=read_image,
         score_boxes=score_boxes,
+        agreement=agreement,
     )
     decision = once(response)
     if not config.expansion or expand is None or decision.chosen is None:
@@ -568,10 +652,11 @@ def _decide_once(
     crop: tuple[int, np.ndarray] | None,
     read_image: Callable[[int], np.ndarray] | None,
     score_boxes: BoxScorer | None,
+    agreement: BoxAgreement | None,
 ) -> ClipDecision:
     """One decision on one set of scores (:func:`decide`'s arguments; distances in the
     poses' units)."""
-    lifted = lift_candidates(response, poses, depth, config, read_image)
+    lifted = lift_candidates(response, poses, depth, config, read_image, agreement)
     first = int(response.frames[0]) if response.frames.size else 0
     hyps = find_hypotheses(
         lifted.points,
@@ -584,12 +669,27 @@ def _decide_once(
     lifted_crop = lift_crop(crop, poses, depth)
     anchor = None if lifted_crop is None else lifted_crop[0]
     chosen = _prefer_crop(hyps, anchor, config)
-    if chosen is None and lifted_crop is not None and config.redetect and score_boxes:
+    candidates = hyps
+    if lifted_crop is not None and agreement is not None and config.crop_colour > 0:
+        assert crop is not None  # lifted
+        looked, place = _crop_place_colours(
+            response, lifted_crop, int(crop[0]), poses, config, agreement
+        )
+        if looked and place is None:
+            # the crop's place was seen without the object before the query frame: it was
+            # put there later, and what gathers there is something else
+            chosen = None
+            candidates = [
+                h for h in hyps if np.linalg.norm(h.centre - lifted_crop[0]) > config.crop_radius
+            ]
+        elif place is not None and chosen is None:
+            return _at_crop_place(response, place, hyps, anchor, lifted, config)
+    elif chosen is None and lifted_crop is not None and config.redetect and score_boxes:
         confirmed = _crop_place_seen(response, lifted_crop, poses, config, score_boxes)
         if confirmed is not None:
             return _at_crop_place(response, confirmed, hyps, anchor, lifted, config)
     if chosen is None:
-        chosen = choose_hypothesis(_not_emptied(hyps, response, poses, config), config)
+        chosen = choose_hypothesis(_not_emptied(candidates, response, poses, config), config)
 
     def empty(reason: str) -> ClipDecision:
         _, scores = response.candidates()
@@ -619,7 +719,9 @@ def _decide_once(
         selected.append(
             SelectedFrame(int(frame), box4(lifted.boxes[best]), float(lifted.scores[best]))
         )
-    out = dataclasses.replace(response, selected=selected, strategy="consensus")
+    out = dataclasses.replace(
+        response, selected=selected, strategy="consensus", place=tuple(chosen.centre)
+    )
     if config.redetect and score_boxes is not None:
         out = _redetect(out, chosen, members, lifted, poses, config, score_boxes)
     index = next(i for i, h in enumerate(hyps) if h is chosen)

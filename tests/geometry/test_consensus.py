@@ -6,6 +6,7 @@ import pytest
 from egoloc.errors import InputError
 from egoloc.geometry.consensus import (
     ConsensusConfig,
+    choice_support,
     choose_hypothesis,
     find_hypotheses,
     last_run,
@@ -55,9 +56,22 @@ def test_most_recent_well_supported_place_wins():
     chosen = choose_hypothesis(hyps, ConsensusConfig(recency=0.5))
     assert np.linalg.norm(chosen.centre - [2, 1, 1]) < 0.05
     assert chosen.span == pytest.approx(4 / 50)
-    # with recency 1 only the best-supported counts
-    chosen = choose_hypothesis(hyps, ConsensusConfig(recency=1.0))
+    # with recency 1 only the best-supported counts: summed over all frames, the older place;
+    # by the best two frames (0.6 + 0.6 each) they tie, and the more recent wins
+    chosen = choose_hypothesis(hyps, ConsensusConfig(recency=1.0, support_views=0))
     assert np.linalg.norm(chosen.centre - [0, 0, 1]) < 0.05
+    chosen = choose_hypothesis(hyps, ConsensusConfig(recency=1.0, support_views=2))
+    assert np.linalg.norm(chosen.centre - [2, 1, 1]) < 0.05
+
+
+def test_the_choice_support_sums_the_best_few_frames():
+    hyp = find_hypotheses(np.zeros((4, 3)), [0.2, 0.7, 0.4, 0.1], [1, 2, 3, 4], ConsensusConfig())[
+        0
+    ]
+    assert hyp.support == pytest.approx(1.4)
+    assert choice_support(hyp, ConsensusConfig(support_views=0)) == pytest.approx(1.4)
+    assert choice_support(hyp, ConsensusConfig(support_views=2)) == pytest.approx(1.1)
+    assert choice_support(hyp, ConsensusConfig(support_views=9)) == pytest.approx(1.4)
 
 
 def test_uncertain_points_join_a_wider_kernel():

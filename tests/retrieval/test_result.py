@@ -93,8 +93,9 @@ def test_json_round_trip(two_sightings: QueryResponse, tmp_path: Path) -> None:
     boxes = r.boxes.copy()
     boxes[5] = np.nan
     r = QueryResponse(
-        r.clip_uid, 2, "3", 130, r.frames, r.scores, boxes, r.selected, r.strategy, None
-    )
+        r.clip_uid, 2, "3", 130, r.frames, r.scores, boxes, r.selected, r.strategy, None,
+        place=(1.0, -2.5, 0.25),
+    )  # fmt: skip
     empty = QueryResponse("clip-b", 0, "1", 0, [], [], np.zeros((0, 4)), note="query frame 0")
     result = VQ2DResult([r, empty], {"peaks": {"strategy": "peak_window"}})
     path = result.save(tmp_path / "out" / "vq2d.json")
@@ -112,6 +113,7 @@ def test_json_round_trip(two_sightings: QueryResponse, tmp_path: Path) -> None:
     np.testing.assert_allclose([s.box for s in a.selected], [s.box for s in r.selected], atol=0.01)
     np.testing.assert_allclose([s.score for s in a.selected], [s.score for s in r.selected], 1e-6)
     assert (a.strategy, a.note, a.query_id) == ("peak_window", None, "clip-a/2/3")
+    assert a.place == (1.0, -2.5, 0.25) and b.place is None
     assert b.frames.size == 0 and b.boxes.shape == (0, 4) and b.note == "query frame 0"
 
 
@@ -125,6 +127,8 @@ def test_bad_responses_are_refused(two_sightings: QueryResponse) -> None:
         QueryResponse("c", 0, "1", 200, r.frames[::-1], r.scores, r.boxes)
     with pytest.raises(InputError, match=r"in \[0, 1\]"):
         QueryResponse("c", 0, "1", 200, r.frames, r.scores + 1, r.boxes)
+    with pytest.raises(InputError, match="place: expected three finite numbers"):
+        QueryResponse("c", 0, "1", 200, r.frames, r.scores, r.boxes, place=(1.0, np.nan, 0.0))
 
 
 def test_bad_files_name_the_field(two_sightings: QueryResponse, tmp_path: Path) -> None:
@@ -146,5 +150,7 @@ def test_bad_files_name_the_field(two_sightings: QueryResponse, tmp_path: Path) 
         VQ2DResult.load(write(lambda d: d["queries"][0]["boxes"].__setitem__(3, [1, 2])))
     with pytest.raises(InputError, match=r"queries\[0\]\.selected\[0\]\.frame"):
         VQ2DResult.load(write(lambda d: d["queries"][0]["selected"][0].pop("frame")))
+    with pytest.raises(InputError, match=r"queries\[0\]\.place: expected \[x, y, z\]"):
+        VQ2DResult.load(write(lambda d: d["queries"][0].update(place=[1, 2])))
     with pytest.raises(InputError, match=r"queries\[0\]\.frames: expected frames before"):
         VQ2DResult.load(write(lambda d: d["queries"][0].update(query_frame=5)))

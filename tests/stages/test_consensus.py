@@ -253,7 +253,10 @@ def test_query_expansion_refuses_a_look_alike_that_disagrees_in_3d():
         return dataclasses.replace(_response(poses, more), proposals=resp.proposals)
 
     depth = PointDepth(poses)
-    conf = ConsensusConfig(expansion=True, expansion_views=4, expansion_min_score=0.5)
+    # supported over its six frames (summed), the object's place is chosen over the decoy's two
+    conf = ConsensusConfig(
+        expansion=True, expansion_views=4, expansion_min_score=0.5, support_views=0
+    )
     d = decide(response, poses, depth, conf, expand=expand)
     (frames, boxes), = asked  # fmt: skip
     assert frames == [5, 4, 3, 2]  # the best views of the chosen place, none of the decoy
@@ -284,3 +287,105 @@ def test_a_place_seen_empty_after_its_last_sighting_gives_way_to_the_recent_one(
     d = decide(_response(poses, kept), poses, depth, ConsensusConfig(empty_frames=3))
     assert d.hypotheses[d.chosen].last_frame == 10
     np.testing.assert_allclose(d.hypotheses[d.chosen].centre, OBJECT, atol=1e-6)
+
+
+def _colours(poses: ClipPoses, present):
+    """The colour agreement with the crop: 0.9 for a box holding the object in a frame where it
+    is there (``present``), 0.3 for any other box."""
+
+    def agreement(frame, boxes):
+        u, v = CAM.project((np.linalg.inv(poses.T_world_cam[frame]) @ np.r_[OBJECT, 1.0])[:3])
+        holds = (boxes[:, 0] <= u) & (u <= boxes[:, 2]) & (boxes[:, 1] <= v) & (v <= boxes[:, 3])
+        return np.where(holds & (frame in present), 0.9, 0.3)
+
+    return agreement
+
+
+def test_colour_agreement_weighs_the_candidates_so_the_place_of_the_crop_colours_wins():
+    poses = _poses()
+    # the head scores the object and the decoy alike; the decoy is seen later: recency picks it
+    sightings = {f: [(OBJECT, 0.5)] for f in range(0, 4)} | {
+        f: [(DECOY, 0.5)] for f in range(6, 10)
+    }
+    response = _response(poses, sightings)
+    depth, colours = PointDepth(poses), _colours(poses, range(FRAMES))
+    head_only = decide(response, poses, depth, ConsensusConfig(appearance=0), agreement=colours)
+    assert [s.frame for s in head_only.response.selected] == [6, 7, 8, 9]
+    d = decide(response, poses, depth, ConsensusConfig(appearance=2), agreement=colours)
+    assert [s.frame for s in d.response.selected] == [0, 1, 2, 3]
+    chosen = d.hypotheses[d.chosen]
+    assert chosen.support == pytest.approx(4 * 0.5 * 0.81, abs=1e-5)  # score x agreement^2
+    np.testing.assert_allclose(d.response.place, OBJECT, atol=1e-6)
+    # min_score still applies to the head's score: 0.15 x 0.81 is not lifted, 0.25 x 0.09 is
+    weak = {f: [(OBJECT, 0.15), (DECOY, 0.25)] for f in range(4)}
+    lifted = decide(_response(poses, weak), poses, depth, ConsensusConfig(appearance=2),
+                    agreement=colours).lifted  # fmt: skip
+    assert lifted.considered == 4
+    np.testing.assert_allclose(lifted.scores, 0.25 * 0.09, atol=1e-6)
+
+
+def test_the_support_of_a_few_agreeing_views_beats_many_weak_ones():
+    poses = _poses()
+    sightings = {f: [(DECOY, 0.25)] for f in range(0, 10)}  # in view all along, weakly
+    sightings |= {f: [*sightings[f], (OBJECT, 0.6)] for f in (3, 4)}
+    response = _response(poses, sightings)
+    depth = PointDepth(poses)
+    summed = decide(response, poses, depth, ConsensusConfig(support_views=0))
+    assert np.linalg.norm(summed.hypotheses[summed.chosen].centre - DECOY) < 1e-6  # 2.5 > 1.2
+    best_two = decide(response, poses, depth, ConsensusConfig(support_views=2))
+    assert [s.frame for s in best_two.response.selected] == [3, 4]  # 1.2 > 0.5
+
+
+def test_the_crop_place_is_checked_in_colour_before_the_query_frame():
+    poses = _poses()
+    response = _response(poses, {f: [(DECOY, 0.4)] for f in range(0, 8)})  # no box on the object
+    crop = (FRAMES - 1, _box(poses, FRAMES - 1, OBJECT))
+    conf = ConsensusConfig(appearance=2, crop_colour=0.55)
+    depth = PointDepth(poses)
+    # it stood there all along: every searched view of the place shows its colours, and the
+    # place is the answer though no candidate cluster formed there
+    there = decide(response, poses, depth, conf, crop=crop, agreement=_colours(poses, range(12)))
+    assert [s.frame for s in there.response.selected] == list(range(11))
+    np.testing.assert_allclose(there.response.place, OBJECT, atol=1e-6)
+    box, true = np.array(there.response.selected[4].box), _box(poses, 4, OBJECT)
+    np.testing.assert_allclose(box[:2] + box[2:], true[:2] + true[2:], atol=1e-6)  # centred
+    # put there after the query frame: only the crop's frame shows it; the decoy is chosen
+    moved = _colours(poses, {FRAMES - 1})
+    d = decide(response, poses, depth, conf, crop=crop, agreement=moved)
+    assert [s.frame for s in d.response.selected] == list(range(8))
+    # and what gathered at the crop's place before (something else standing there) neither
+    sightings = {f: [(DECOY, 0.4)] for f in range(8)} | {f: [(OBJECT, 0.4)] for f in (8, 9, 10)}
+    other = _response(poses, sightings)
+    unchecked = decide(
+        other, poses, depth, ConsensusConfig(appearance=2, crop_colour=0.0), crop=crop,
+        agreement=moved,
+    )  # fmt: skip
+    assert [s.frame for s in unchecked.response.selected] == [8, 9, 10]  # the crop's place
+    d = decide(other, poses, depth, conf, crop=crop, agreement=moved)
+    assert [s.frame for s in d.response.selected] == list(range(8))
+    # a crop frame without a pose: no crop place, nothing is checked
+    short = ClipPoses.unposed(np.arange(FRAMES), CAM)
+    short.T_world_cam[:] = poses.T_world_cam
+    short.source[:-1], short.model_id[:-1], short.sim3 = "mapper", 0, Sim3.identity()
+    d = decide(response, short, depth, conf, crop=crop, agreement=_colours(poses, range(12)))
+    assert d.anchor is None and [s.frame for s in d.response.selected] == list(range(8))
+
+
+def test_a_place_seen_in_one_view_without_depth_is_answered_at_the_decided_place():
+    poses = _poses()
+    response = _response(poses, {f: [(DECOY, 0.4)] for f in range(0, 8)})
+    crop = (FRAMES - 1, _box(poses, FRAMES - 1, OBJECT))
+    conf = ConsensusConfig(appearance=2, crop_colour=0.55)
+    there = decide(response, poses, PointDepth(poses), conf, crop=crop,
+                   agreement=_colours(poses, range(12)))  # fmt: skip
+    one = dataclasses.replace(there.response, selected=there.response.selected[-1:])
+    # the clip's SfM points give no depth here, and one view cannot be triangulated
+    loc = localize(one, poses, LocalizationConfig(), lambda f: None)
+    np.testing.assert_allclose(loc.world, OBJECT, atol=1e-6)
+    assert loc.frames == (10,) and loc.reason is None
+    off = localize(one, poses, LocalizationConfig(triangulate_missing=False), lambda f: None)
+    assert off.world is None and "depth" in off.reason
+    none = localize(
+        dataclasses.replace(one, place=None), poses, LocalizationConfig(), lambda f: None
+    )
+    assert none.world is None and "two posed response frames" in none.reason
