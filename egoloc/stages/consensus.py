@@ -8,11 +8,20 @@ boxes, :mod:`egoloc.geometry.triangulate`), and
 :func:`egoloc.geometry.consensus.find_hypotheses` clusters them: the views of the queried
 object agree in 3D, wrong boxes scatter or gather on a look-alike.
 
+A candidate weighs its head score times its colour agreement with the visual crop
+(:mod:`egoloc.retrieval.appearance`, to the power ``appearance``): the head tells objects from
+background, the colours tell the queried object from objects of other colours, which the head
+scores alike on small objects.
+
 The winning hypothesis (:func:`egoloc.geometry.consensus.choose_hypothesis`: the most recently
 seen of the well-supported places) gives the response: the last run of frames before the query
 frame that see it, each with its best box there. Optionally the visual crop helps to recognise
 the object's cluster: the crop's own frame (after the query frame) is lifted like a candidate,
-and a supported hypothesis within ``crop_radius`` of it is preferred. It never gives the
+and a supported hypothesis within ``crop_radius`` of it is preferred. With ``crop_colour`` that
+place is first checked in the frames before the query frame: where most of its views there
+agree in colour with the crop (against its views from the crop's frame on), it is the answer
+even without a cluster (the short track of a small object); where they do not, the object was
+put there after the query frame and nothing gathered there is chosen. The crop never gives the
 answer itself: the answer's point always comes from the sightings before the query frame, and
 an object moved after the query frame has no such sighting near the crop.
 
