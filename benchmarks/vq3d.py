@@ -6,7 +6,8 @@ decision (``per_frame``: the peak windows it replaces; ``consensus``: the 3D con
 the visual crop's place; ``default`` adds it; ``no_appearance``: the candidates weighed by
 the head's score alone, not its colour agreement with the crop; ``no_crop_colour``: the crop's
 place not checked in colour before the query frame; ``support_all``: a place's support summed
-over all its frames, not its best few; ``no_triangulate``/``triangulate`` and
+over all its frames, not its best few; ``views_point``: the response views back-projected for
+the answer instead of the decided place; ``no_triangulate``/``triangulate`` and
 ``expansion``/``no_expansion``: the default with the triangulation of depthless candidates, or
 the clip as extra queries, switched). ``decision_s_per_clip`` gives each row's decision time:
 the cost of the expansion's second pass.
@@ -124,6 +125,10 @@ def main(argv: list[str] | None = None) -> int:
         ),
         "support_all": dataclasses.replace(
             default, consensus=dataclasses.replace(decided, support_views=0)
+        ),
+        # the answer from the response views back-projected, not the decided place
+        "views_point": dataclasses.replace(
+            default, localization=dataclasses.replace(default.localization, place="fallback")
         ),
         # each part of the default switched: triangulation of depthless candidates, the clip
         # as extra queries

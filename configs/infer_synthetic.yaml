@@ -39,4 +39,5 @@ pipeline:
     method: backproject
     aggregation: weighted
     depth: sfm          # median z-depth of the sparse SfM points inside the box: no weights needed
+    place: answer       # the clip decision's place is the answer (fallback: back-project the views)
 device: cpu

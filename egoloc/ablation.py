@@ -12,8 +12,9 @@
   per-frame peak windows it replaces, the consensus alone (best supported, then most recent),
   and with the visual crop's place recognising the object's cluster (the default); then the
   default without each of its colour parts (the candidates' colour agreement with the crop,
-  the colour check of the crop's place, the support of a place's best few frames), without
-  the triangulation of candidates that have no depth, and with the clip's
+  the colour check of the crop's place, the support of a place's best few frames), with the
+  response views back-projected instead of the decided place as the answer, without the
+  triangulation of candidates that have no depth, and with the clip's
   confident views as extra visual queries for a second scoring pass (query expansion).
 
 The per-frame rows (``strategy``, ``aggregation``, ``window``) turn the clip-level decision off,
@@ -125,6 +126,7 @@ TABLES: dict[str, list[tuple[str, Variant]]] = {
         ("default, candidates weighed by the head alone (no colour)", _consensus(appearance=0.0)),
         ("default, the crop's place not checked in colour", _consensus(crop_colour=0.0)),
         ("default, support summed over all frames", _consensus(support_views=0)),
+        ("default, the response views back-projected (place: fallback)", _loc(place="fallback")),
         (
             f"default {_TOGGLE[_DECIDE.triangulate]} triangulating depthless candidates",
             _consensus(triangulate=not _DECIDE.triangulate),

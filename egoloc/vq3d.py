@@ -35,6 +35,7 @@ from egoloc.utils.checks import require_one_of
 log = logging.getLogger("egoloc.vq3d")
 
 METHODS = ("backproject", "triangulate")
+PLACES = ("answer", "fallback")
 
 
 @dataclass(frozen=True)
@@ -61,6 +62,12 @@ class LocalizationConfig:
             often hold no SfM point), triangulate the views' box centres instead (with the
             parallax and reprojection checks of ``triangulate``); failing that, the place where
             the clip-level decision saw the object (:attr:`QueryResponse.place`), if any.
+        place: ``answer``: where the clip-level decision gives a place, it is the answer (the
+            mode of its sightings before the query frame, each at its own depth; or the
+            visual crop's place once the views before the query frame showed the object
+            there), and the selected frames only say which views saw it; ``fallback``: the
+            selected frames are back-projected as for any selection, and the place is used
+            only when none of them has a depth.
     """
 
     method: Literal["backproject", "triangulate"] = "backproject"
@@ -71,10 +78,12 @@ class LocalizationConfig:
     min_score: float = 0.0
     max_reprojection_px: float = 20.0
     triangulate_missing: bool = True
+    place: Literal["answer", "fallback"] = "answer"
 
     def __post_init__(self) -> None:
         require_one_of("localization config", "method", METHODS, self.method)
         require_one_of("localization config", "aggregation", AGGREGATIONS, self.aggregation)
+        require_one_of("localization config", "place", PLACES, self.place)
 
 
 @dataclass(frozen=True)
@@ -191,6 +200,10 @@ def localize_query(
 
     frames = [u[0] for u in used]
     scores = np.array([u[3] for u in used])
+    if config.place == "answer" and response.place is not None:
+        return _located(
+            np.array(response.place), query_pose, units, frames, np.zeros((0, 3)), scores
+        )
     centers = box_center(np.stack([u[2] for u in used]))
 
     def triangulated() -> np.ndarray | str:
@@ -243,6 +256,19 @@ def localize_query(
             # the clip-level decision's place: the point its views saw the object at
             world = np.array(response.place) if isinstance(found, str) else found
             points = np.zeros((0, 3))
+    return _located(world, query_pose, units, frames, points, scores)
+
+
+def _located(
+    world: np.ndarray,
+    query_pose: np.ndarray | None,
+    units: str,
+    frames: list[int],
+    points: np.ndarray,
+    scores: np.ndarray,
+) -> QueryLocation:
+    """The location of a world point ``(3,)`` found from ``frames``, in the query camera's
+    coordinates too when the query frame has a pose."""
     query = None if query_pose is None else to_camera_frame(world, query_pose)
     reason = None if query_pose is not None else "query frame has no pose"
     return QueryLocation(world, query, query_pose, units, tuple(frames), points, scores, reason)

@@ -25,7 +25,7 @@ def test_the_tables_have_the_papers_rows():
 
 def test_the_decision_table_adds_one_part_at_a_time():
     rows = list(_rows("decision").values())
-    assert [c.decides_by_clip for c in rows] == [False] + [True] * 8
+    assert [c.decides_by_clip for c in rows] == [False] + [True] * 9
     assert [c.consensus.crop_radius > 0 for c in rows[1:4]] == [False, False, True]
     assert [c.consensus.crop_colour > 0 for c in rows[1:4]] == [False, False, True]
     assert [c.consensus.recency for c in rows[1:3]] == [1.0, PipelineConfig().consensus.recency]
@@ -36,13 +36,17 @@ def test_the_decision_table_adds_one_part_at_a_time():
         return dataclasses.replace(default, consensus=dataclasses.replace(default.consensus, **kw))
 
     # then one part of the default switched each: the colour weights, the colour check of the
-    # crop's place, the support of the best few frames, triangulation, query expansion
+    # crop's place, the support of the best few frames, the place as the answer,
+    # triangulation, query expansion
     assert default.consensus.appearance > 0 and rows[4] == switched(appearance=0.0)
     assert default.consensus.crop_colour > 0 and rows[5] == switched(crop_colour=0.0)
     assert default.consensus.support_views > 0 and rows[6] == switched(support_views=0)
-    assert rows[7] == switched(triangulate=not default.consensus.triangulate)
-    assert rows[8].consensus.expansion != default.consensus.expansion
-    assert rows[8].scoring_settings.proposals == rows[8].consensus.expansion
+    views = dataclasses.replace(default.localization, place="fallback")
+    assert default.localization.place == "answer"
+    assert rows[7] == dataclasses.replace(default, localization=views)
+    assert rows[8] == switched(triangulate=not default.consensus.triangulate)
+    assert rows[9].consensus.expansion != default.consensus.expansion
+    assert rows[9].scoring_settings.proposals == rows[9].consensus.expansion
 
 
 def test_fusing_rows_select_several_views_and_change_only_their_setting():

@@ -8,6 +8,7 @@ import dataclasses
 import numpy as np
 import pytest
 
+from egoloc.errors import InputError
 from egoloc.geometry.camera import Camera
 from egoloc.geometry.consensus import ConsensusConfig
 from egoloc.geometry.depth import DepthEstimate
@@ -86,13 +87,17 @@ def test_a_supported_place_beats_a_single_high_scoring_outlier():
     assert [s.frame for s in decision.response.selected] == list(range(6))
     assert decision.response.strategy == "consensus"
     assert decision.hypotheses[decision.chosen].support == pytest.approx(2.4, abs=1e-5)
-    # the localisation stage fuses the chosen views; its own SfM depth has no point here, so
-    # it triangulates their box centres, or (with that off) says there is no depth
-    loc = localize(decision.response, poses, LocalizationConfig(), lambda f: None)
+    # with the views back-projected (place: fallback) the localisation stage fuses them; its
+    # own SfM depth has no point here, so it triangulates their box centres, or (with that
+    # off) says there is no depth; by default the decided place is the answer
+    views = LocalizationConfig(place="fallback")
+    loc = localize(decision.response, poses, views, lambda f: None)
     np.testing.assert_allclose(loc.world, OBJECT, atol=1e-6)
-    off = LocalizationConfig(triangulate_missing=False)
+    off = dataclasses.replace(views, triangulate_missing=False)
     loc = localize(decision.response, poses, off, lambda f: None)
     assert loc.world is None and "depth" in loc.reason
+    loc = localize(decision.response, poses, LocalizationConfig(), lambda f: None)
+    np.testing.assert_allclose(loc.world, decision.hypotheses[decision.chosen].centre)
     from egoloc.vq3d import localize_query
 
     loc = localize_query(decision.response, poses, PointDepth(poses), LocalizationConfig())
@@ -371,7 +376,7 @@ def test_the_crop_place_is_checked_in_colour_before_the_query_frame():
     assert d.anchor is None and [s.frame for s in d.response.selected] == list(range(8))
 
 
-def test_a_place_seen_in_one_view_without_depth_is_answered_at_the_decided_place():
+def test_the_decided_place_is_the_answer_or_the_fallback_of_views_without_depth():
     poses = _poses()
     response = _response(poses, {f: [(DECOY, 0.4)] for f in range(0, 8)})
     crop = (FRAMES - 1, _box(poses, FRAMES - 1, OBJECT))
@@ -379,13 +384,22 @@ def test_a_place_seen_in_one_view_without_depth_is_answered_at_the_decided_place
     there = decide(response, poses, PointDepth(poses), conf, crop=crop,
                    agreement=_colours(poses, range(12)))  # fmt: skip
     one = dataclasses.replace(there.response, selected=there.response.selected[-1:])
-    # the clip's SfM points give no depth here, and one view cannot be triangulated
-    loc = localize(one, poses, LocalizationConfig(), lambda f: None)
+    # "answer": the place is the answer, whatever the views' depths say
+    shifted = PointDepth(poses, (OBJECT + [0.0, 0.3, 0.0],))
+    from egoloc.vq3d import localize_query
+
+    loc = localize_query(there.response, poses, shifted, LocalizationConfig(place="answer"))
+    np.testing.assert_allclose(loc.world, OBJECT, atol=1e-6)
+    assert loc.frames == tuple(range(11)) and loc.reason is None
+    # "fallback": the views are back-projected; the place only stands in when none has a
+    # depth (the clip's SfM points give none here, and one view cannot be triangulated)
+    fallback = LocalizationConfig(place="fallback")
+    loc = localize(one, poses, fallback, lambda f: None)
     np.testing.assert_allclose(loc.world, OBJECT, atol=1e-6)
     assert loc.frames == (10,) and loc.reason is None
-    off = localize(one, poses, LocalizationConfig(triangulate_missing=False), lambda f: None)
-    assert off.world is None and "depth" in off.reason
-    none = localize(
-        dataclasses.replace(one, place=None), poses, LocalizationConfig(), lambda f: None
-    )
+    off = dataclasses.replace(fallback, triangulate_missing=False)
+    assert localize(one, poses, off, lambda f: None).world is None
+    none = localize(dataclasses.replace(one, place=None), poses, fallback, lambda f: None)
     assert none.world is None and "two posed response frames" in none.reason
+    with pytest.raises(InputError, match="place"):
+        LocalizationConfig(place="nearest")
