@@ -108,8 +108,9 @@ class QueryResponse:
         proposals: every proposal of the searched frames with its embedding, when the
             scoring kept them (``ScoringConfig.proposals``), else ``None``.
         place: ``(3,)`` where the clip-level decision saw the object (its chosen place, world
-            frame of the clip's poses), the point localisation falls back to when none of the
-            selected frames has a depth; ``None`` for a per-frame selection.
+            frame of the clip's poses): the answer, or the point localisation falls back to
+            when none of the selected frames has a depth (``LocalizationConfig.place``);
+            ``None`` for a per-frame selection.
     """
 
     clip_uid: str
