@@ -33,8 +33,6 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from egoloc.data.annotations import Annotations, load_annotations
 from egoloc.data.ego4d.intrinsics import load_intrinsics
 from egoloc.data.ego4d.mapping import link_vq3d_to_vq2d
@@ -44,7 +42,7 @@ from egoloc.data.ego4d.renderings import load_renderings
 from egoloc.data.ego4d.vq2d import VQ2DFile, VQ2DQuery
 from egoloc.data.ego4d.vq3d import VQ3DFile
 from egoloc.data.frames import FrameSource
-from egoloc.data.images import scaled_box
+from egoloc.data.images import box_scale, scaled_box
 from egoloc.data.manifest import Manifest
 from egoloc.errors import EgolocError, InputError
 from egoloc.geometry.camera import Camera
@@ -407,13 +405,7 @@ def _crop_colours(
     try:
         image = read(vc.frame_number)
         h, w = image.shape[:2]
-        return crop_agreement(
-            image,
-            scaled_box(vc, w, h),
-            read,
-            bins,
-            np.array([w / vc.original_width, h / vc.original_height] * 2),
-        )
+        return crop_agreement(image, scaled_box(vc, w, h), read, bins, box_scale(vc, w, h))
     except InputError:
         return None
 

@@ -156,8 +156,13 @@ def augment_crop(
     return (crop * (1.0 + augment.brightness * u[5])).clamp_(0.0, 1.0)
 
 
+def box_scale(box: FrameBox, width: int, height: int) -> np.ndarray:
+    """``(4,)`` pixels of a ``width x height`` frame file per pixel of the original frame the
+    annotation was made on (x, y, x, y): what boxes in original pixels are multiplied by."""
+    return np.array([width / box.original_width, height / box.original_height] * 2)
+
+
 def scaled_box(box: FrameBox, width: int, height: int) -> np.ndarray:
     """``box`` in the pixels of a ``width x height`` frame file (which may be smaller than the
     original frame the annotation was made on), ``(4,)``."""
-    sx, sy = width / box.original_width, height / box.original_height
-    return box.xyxy * np.array([sx, sy, sx, sy])
+    return box.xyxy * box_scale(box, width, height)

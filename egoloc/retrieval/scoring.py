@@ -49,7 +49,7 @@ from tqdm.auto import tqdm
 from egoloc.data.ego4d.records import QueryKey
 from egoloc.data.ego4d.vq2d import VQ2DQuery
 from egoloc.data.frames import FrameSource
-from egoloc.data.images import image_to_tensor, scaled_box
+from egoloc.data.images import box_scale, image_to_tensor, scaled_box
 from egoloc.errors import InputError
 from egoloc.retrieval.result import ClipProposals, QueryResponse
 from egoloc.utils.io import atomic_path, check_zip, settings_hash
@@ -176,8 +176,7 @@ def prepare_query(
         return PreparedQuery(query, note=f"visual crop refused: {e}")
     if photo is not None:
         return PreparedQuery(query, crop=crop, scale=np.ones(4))
-    scale = np.array([w / vc.original_width, h / vc.original_height] * 2)
-    return PreparedQuery(query, crop=crop, scale=scale)
+    return PreparedQuery(query, crop=crop, scale=box_scale(vc, w, h))
 
 
 def _cache_key(
