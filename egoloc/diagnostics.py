@@ -12,6 +12,12 @@ Each VQ3D query of a run falls in one class:
 
 Queries are also split into ``moved`` (their object was carried during the clip) and
 ``unmoved`` by the truth's ``moved`` flag, so a run's figures can be read for both.
+
+A wrong object is chosen either because the detector never offered the queried one or because
+the decision passed it over. :func:`track_recall` tells them apart: over the frames of the
+query's true response track (its last sighting before the query frame), how often one of the
+query's kept candidates covers the true box (IoU >= 0.5), and how often one of the candidates
+the clip-level decision lifted to 3D does.
 """
 
 from __future__ import annotations
@@ -21,13 +27,58 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
+import torch
+from torchvision.ops import box_iou
 
-from egoloc.data.ego4d.records import QueryKey
+from egoloc.data.ego4d.records import FrameBox, QueryKey
 from egoloc.data.synthetic.truth import load_clip_truth, query_moved
 from egoloc.evaluation import EvalResult, evaluate, success_threshold
 from egoloc.pipeline import ClipResult, Dataset, predictions_for
+from egoloc.retrieval.result import QueryResponse
+from egoloc.stages.consensus import LiftedCandidates
 
 CLASSES = ("ok", "wrong_object", "off", "no_depth", "no_pose", "not_found")
+TRACK_IOU = 0.5
+"""The IoU with the true box at which a candidate box covers the object (:func:`track_recall`)."""
+
+
+def _covers(boxes: np.ndarray, truth: np.ndarray) -> bool:
+    """Whether one of ``boxes (N, 4)`` (NaN rows: none) has IoU >= :data:`TRACK_IOU` with
+    ``truth (4,)``."""
+    boxes = boxes[np.isfinite(boxes).all(1)]
+    if boxes.shape[0] == 0:
+        return False
+    iou = box_iou(torch.from_numpy(boxes).double(), torch.from_numpy(truth[None]).double())
+    return bool((iou >= TRACK_IOU).any())
+
+
+def track_recall(
+    track: Sequence[FrameBox], response: QueryResponse, lifted: LiftedCandidates | None = None
+) -> dict[str, Any] | None:
+    """How often the queried object was among the candidates on its true response track.
+
+    Args:
+        track: the query's true response track (boxes in original pixels).
+        response: the query's scored signal with its kept candidates.
+        lifted: the candidates the clip-level decision lifted to 3D (``None``: no decision).
+
+    Returns:
+        ``{"frames": T, "candidates": c, "lifted": l}``: of the ``T`` track frames that were
+        searched, the fraction where a kept candidate covers the true box, and where a lifted
+        one does (``None`` without ``lifted``); ``None`` when no track frame was searched.
+    """
+    boxes, _ = response.candidates()
+    rows = {int(f): j for j, f in enumerate(response.frames.tolist())}
+    seen = [(rows[b.frame_number], b) for b in track if b.frame_number in rows]
+    if not seen:
+        return None
+    candidates = [_covers(boxes[j].astype(np.float64), b.xyxy) for j, b in seen]
+    out: dict[str, Any] = {"frames": len(seen), "candidates": float(np.mean(candidates))}
+    out["lifted"] = None
+    if lifted is not None:
+        hits = [_covers(lifted.boxes[lifted.frames == b.frame_number], b.xyxy) for _, b in seen]
+        out["lifted"] = float(np.mean(hits))
+    return out
 
 
 def _no_answer_class(reason: str | None) -> str:
@@ -50,13 +101,16 @@ def classify(
 
     Returns:
         ``(metrics, per_query)``: the official evaluation, and per VQ3D key its ``class``,
-        ``moved`` flag, ``l2`` and ``success``.
+        ``moved`` flag, ``l2``, ``success`` and ``track`` (:func:`track_recall`, ``None``
+        without a response or a searched track frame).
     """
     manifest = dataset.manifest
     if manifest is None or manifest.ground_truth is None:
         raise ValueError("classify needs a synthetic dataset with ground truth")
     evaluation = evaluate(dataset.vq3d, predictions_for(dataset, results))
     locations = {k: loc for r in results for k, loc in r.locations.items()}
+    responses = {k: resp for r in results for k, resp in r.responses.items()}
+    decisions = {k: d for r in results for k, d in r.decisions.items()}
     rows = {row.key: row for row in evaluation.rows}
     gt = {q.key: q for q in dataset.vq3d.queries}
     truths: dict[str, Any] = {}
@@ -92,7 +146,21 @@ def classify(
                 cls = "off"
             else:
                 cls = "ok"
-        out[q3.key] = {"class": cls, "moved": moved, "l2": row.l2, "success": row.success}
+        response, decision = responses.get(q2.key), decisions.get(q2.key)
+        track = (
+            None
+            if response is None
+            else track_recall(
+                q2.response_track, response, None if decision is None else decision.lifted
+            )
+        )
+        out[q3.key] = {
+            "class": cls,
+            "moved": moved,
+            "l2": row.l2,
+            "success": row.success,
+            "track": track,
+        }
     return evaluation, out
 
 
@@ -112,10 +180,21 @@ def class_counts(per_query: dict[QueryKey, dict[str, Any]]) -> dict[str, dict[st
 
 def l2_summary(per_query: dict[QueryKey, dict[str, Any]], moved: bool | None = None) -> dict:
     """A group's figures (``moved`` True or False; ``None``: all queries): how many, Succ (%),
-    mean and median L2 (m) and how many answers are over 1 m away."""
+    mean and median L2 (m), how many answers are over 1 m away, and the mean
+    :func:`track_recall` fractions over the queries that have them (``track_candidates``,
+    ``track_lifted``; ``None`` when none has)."""
     group = [v for v in per_query.values() if moved is None or v["moved"] == moved]
     l2 = [v["l2"] for v in group if v["l2"] is not None]
+
+    def track_mean(name: str) -> float | None:
+        values = [
+            v["track"][name] for v in group if v.get("track") and v["track"][name] is not None
+        ]
+        return float(np.mean(values)) if values else None
+
     return {
+        "track_candidates": track_mean("candidates"),
+        "track_lifted": track_mean("lifted"),
         "queries": len(group),
         "answered": len(l2),
         "succ": 100.0 * sum(v["success"] for v in group) / len(group) if group else None,

@@ -1,0 +1,103 @@
+"""Was the object on offer? The recall of the candidates on the true response track."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from egoloc.data.ego4d.records import FrameBox, QueryKey
+from egoloc.diagnostics import l2_summary, track_recall
+from egoloc.retrieval.result import QueryResponse
+from egoloc.stages.consensus import LiftedCandidates
+
+TRUE = np.array([20.0, 20.0, 40.0, 40.0])
+NAN = np.full(4, np.nan)
+
+
+def _track(*frames: int) -> list[FrameBox]:
+    return [FrameBox(f, *TRUE.tolist(), original_width=100, original_height=100) for f in frames]
+
+
+def _response() -> QueryResponse:
+    """Frames 10-12 searched, two candidates each: frame 10 has the true box second; frame 11 a
+    box half a width off (IoU 1/3); frame 12 a box of half the true one's height inside it
+    (IoU exactly 0.5), then nothing."""
+    boxes = np.array(
+        [
+            [[60.0, 60.0, 80.0, 80.0], TRUE],
+            [[30.0, 20.0, 50.0, 40.0], NAN],
+            [[20.0, 20.0, 40.0, 30.0], NAN],
+        ]
+    )
+    scores = np.array([[0.9, 0.3], [0.5, 0.0], [0.4, 0.0]])
+    return QueryResponse(
+        clip_uid="c",
+        annotation_index=0,
+        qset_id="1",
+        query_frame=20,
+        frames=np.array([10, 11, 12]),
+        scores=scores[:, 0],
+        boxes=boxes[:, 0],
+        candidate_boxes=boxes,
+        candidate_scores=scores,
+    )
+
+
+def _lifted(frames: list[int], boxes: list[np.ndarray]) -> LiftedCandidates:
+    n = len(frames)
+    return LiftedCandidates(
+        points=np.zeros((n, 3)),
+        scores=np.ones(n),
+        frames=np.array(frames, dtype=np.int64),
+        boxes=np.array(boxes, dtype=np.float64).reshape(-1, 4),
+        depths=np.ones(n),
+        sigmas=np.ones(n),
+        considered=n,
+        no_pose=0,
+        no_depth=0,
+    )
+
+
+def test_track_recall_counts_the_searched_track_frames_a_candidate_covers():
+    # frame 13 is on the track but was not searched: it does not count
+    out = track_recall(_track(10, 11, 12, 13), _response())
+    assert out == {"frames": 3, "candidates": 2 / 3, "lifted": None}
+
+
+def test_track_recall_of_the_lifted_candidates_looks_at_each_frame_apart():
+    # the true box lifted in frame 11 does not cover frame 10's object; frame 10's lifted box
+    # is the wrong one
+    lifted = _lifted([10, 11], [np.array([60.0, 60.0, 80.0, 80.0]), TRUE])
+    out = track_recall(_track(10, 11, 12), _response(), lifted)
+    assert out is not None
+    assert out["lifted"] == 1 / 3
+    none_lifted = track_recall(_track(10, 11, 12), _response(), _lifted([], []))
+    assert none_lifted is not None and none_lifted["lifted"] == 0.0
+
+
+def test_track_recall_without_a_searched_track_frame_is_none():
+    assert track_recall(_track(30, 31), _response()) is None
+    assert track_recall([], _response()) is None
+
+
+def test_the_summary_averages_the_track_recall_of_the_queries_that_have_it():
+    key = QueryKey("c", 0, "1")
+    per_query = {
+        key: {
+            "moved": True,
+            "l2": 0.1,
+            "success": True,
+            "track": {"candidates": 0.5, "lifted": 0.25},
+        },
+        QueryKey("c", 0, "2"): {
+            "moved": True,
+            "l2": 2.0,
+            "success": False,
+            "track": {"candidates": 1.0, "lifted": None},
+        },
+        QueryKey("c", 0, "3"): {"moved": False, "l2": None, "success": False, "track": None},
+    }
+    moved = l2_summary(per_query, True)
+    assert moved["track_candidates"] == 0.75
+    assert moved["track_lifted"] == 0.25
+    unmoved = l2_summary(per_query, False)
+    assert unmoved["track_candidates"] is None and unmoved["track_lifted"] is None
