@@ -29,6 +29,12 @@ The benchmark installs nothing: without a ``colmap`` program (Debian: ``apt-get 
 colmap``) ``--peer`` stops at once and says so. ``speedup_vs_peer`` is the peer's
 ``total_s`` over this project's at the longest length both ran.
 
+Each length's record is kept in the work folder (``ours-N.json``, ``peer-N.json``) with the
+settings it was measured with; a later run with the same seed, threads and settings reuses it
+instead of measuring again (``"reused": true`` in its record; ``--fresh`` measures every
+length anew). The peer's mapper grows fast with the length (hours at 1200 frames on 2 cores),
+so a long comparison can be run in parts: an interrupted run loses only the length it was on.
+
 Usage::
 
     python benchmarks/poses_scaling.py --seed 5 --json scaling.json [--frames 300,1200] [--peer]
@@ -59,6 +65,7 @@ from egoloc.data.manifest import Manifest
 from egoloc.data.synthetic.export import generate_world
 from egoloc.data.synthetic.settings import WorldSettings
 from egoloc.data.synthetic.truth import load_clip_truth, load_world
+from egoloc.errors import EgolocError
 from egoloc.geometry.camera import Camera
 from egoloc.geometry.clip_poses import pose_clip
 from egoloc.geometry.pose import camera_center, rotation_angle_deg
@@ -95,6 +102,7 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument("--peer", action="store_true", help="also run EgoLoc's COLMAP 3.8 commands")
     p.add_argument("--peer-max-frames", type=int, default=1200, help="longest clip for the peer")
     p.add_argument("--colmap", default="colmap", help="the peer's COLMAP program")
+    p.add_argument("--fresh", action="store_true", help="measure lengths already measured again")
     # one length in this process (the parent runs each length through this)
     p.add_argument("--one", choices=("ours", "peer"), help=argparse.SUPPRESS)
     p.add_argument("--length", type=int, help=argparse.SUPPRESS)
@@ -312,9 +320,43 @@ def run_peer(args: argparse.Namespace, frames: int) -> dict[str, Any]:
     }
 
 
+def measured_with(args: argparse.Namespace, mode: str, frames: int) -> dict[str, Any]:
+    """What a length's record depends on: the seed, the length, the threads, and this
+    project's SfM settings or the peer's program."""
+    setup: dict[str, Any] = {"seed": args.seed, "mode": mode, "frames": frames}
+    setup["threads"] = args.threads
+    if mode == "ours":
+        setup["sfm"] = dataclasses.asdict(SfMConfig(num_threads=args.threads))
+    else:
+        setup["colmap"] = args.colmap
+    normalised: dict[str, Any] = json.loads(json.dumps(setup))  # tuples as JSON reads them
+    return normalised
+
+
+def earlier_record(path: Path, setup: dict[str, Any], fresh: bool) -> dict[str, Any] | None:
+    """The record at ``path`` when it was measured with ``setup`` (and ``fresh`` is off),
+    marked ``"reused"``; ``None`` when there is none, it is unreadable, or its settings
+    differ."""
+    if fresh or not path.is_file():
+        return None
+    try:
+        earlier: dict[str, Any] = read_json(path)
+    except (OSError, ValueError, EgolocError):  # unreadable or cut short: measure again
+        return None
+    if earlier.get("measured_with") != setup or "peak_rss_mb" not in earlier:
+        return None
+    return {**earlier, "reused": True}
+
+
 def run_child(args: argparse.Namespace, mode: str, frames: int) -> dict[str, Any]:
-    """Run one length in a process of its own; its record with ``peak_rss_mb`` added."""
+    """Run one length in a process of its own; its record with ``peak_rss_mb`` added (the
+    record of an earlier run with the same settings, unless ``--fresh``)."""
     out = args.work / f"{mode}-{frames}.json"
+    setup = measured_with(args, mode, frames)
+    earlier = earlier_record(out, setup, args.fresh)
+    if earlier is not None:
+        log.info("%s: %d frames: reusing %s", mode, frames, out)
+        return earlier
     argv = [sys.executable, __file__, "--seed", str(args.seed), "--json", str(args.json)]
     argv += ["--work", str(args.work), "--threads", str(args.threads), "--colmap", args.colmap]
     argv += ["--one", mode, "--length", str(frames), "--out", str(out)]
@@ -327,6 +369,8 @@ def run_child(args: argparse.Namespace, mode: str, frames: int) -> dict[str, Any
     record: dict[str, Any] = read_json(out)
     child_rss = record.pop("children_peak_rss_kb", 0)
     record["peak_rss_mb"] = max(usage.ru_maxrss, child_rss) / 1024  # Linux: kilobytes
+    record["measured_with"] = setup
+    write_json(out, record)
     return record
 
 

@@ -76,3 +76,26 @@ def test_time_exponent_is_the_log_log_slope():
     records[-1]["total_s"] = 100.0 * 8**1.5
     assert bench.time_exponent(records) == pytest.approx(1.5)
     assert bench.time_exponent(records[:1]) is None
+
+
+def test_a_length_measured_with_the_same_settings_is_reused_and_only_then(tmp_path):
+    import argparse
+
+    args = argparse.Namespace(seed=11, threads=2, colmap="colmap")
+    setup = bench.measured_with(args, "ours", 1200)
+    assert setup["sfm"]["num_threads"] == 2 and setup["frames"] == 1200
+    path = tmp_path / "ours-1200.json"
+    assert bench.earlier_record(path, setup, fresh=False) is None  # nothing measured yet
+    bench.write_json(path, {"frames": 1200, "total_s": 410.0, "peak_rss_mb": 525.6,
+                            "measured_with": setup})  # fmt: skip
+    again = bench.earlier_record(path, setup, fresh=False)
+    assert again is not None and again["reused"] and again["total_s"] == 410.0
+    assert bench.earlier_record(path, setup, fresh=True) is None
+    other = bench.measured_with(
+        argparse.Namespace(seed=11, threads=1, colmap="colmap"), "ours", 1200
+    )
+    assert bench.earlier_record(path, other, fresh=False) is None
+    peer = bench.measured_with(args, "peer", 1200)
+    assert "sfm" not in peer and bench.earlier_record(path, peer, fresh=False) is None
+    path.write_text('{"frames": 1200, "total')  # cut short
+    assert bench.earlier_record(path, setup, fresh=False) is None
