@@ -11,7 +11,9 @@ unknown). A robust Sim3 from the localised centres to the given ones (RANSAC,
 is the RMS distance over its inliers. A model of the clip registered by fewer than
 ``SfMConfig.reg_min_renderings`` renderings is not registered: when no model is, the clip's
 registration fails (its poses stay in reconstruction units, ``failure`` says why); when
-another model is, its frames lose their poses (they are in no common frame).
+another model is, its frames lose their poses (they are in no common frame) and are localised
+again in the registered map like any unposed frame (:func:`relocalize_dropped`); those that
+cannot be are listed with why in ``report["localization"]["unposed"]``.
 
 Rendering images appear in the clip's database as ``renderings/<name>``.
 """
@@ -40,7 +42,11 @@ from egoloc.geometry.sfm.database import (
     writing_database,
 )
 from egoloc.geometry.sfm.features import extract_features
-from egoloc.geometry.sfm.localization import Localization, localize_images
+from egoloc.geometry.sfm.localization import (
+    Localization,
+    localize_images,
+    localize_unregistered,
+)
 from egoloc.geometry.sfm.matching import match_to_keyframes
 from egoloc.geometry.sfm.record import ClipPoses
 from egoloc.geometry.sim3 import Sim3, estimate_sim3_ransac
@@ -253,6 +259,8 @@ def register(
     with open_database(db_path) as db:
         have = {im.name for im in db.read_all_images() if db.exists_keypoints(im.image_id)}
     todo = [n for n in names if n not in have]
+    # reading rewrites the file too (SQLite folds its write-ahead log back in), so the reads
+    # are inside the block that seals it again
     with writing_database(db_path):
         if todo:
             extract_features(
@@ -264,33 +272,33 @@ def register(
                 prior_focal=renderings.camera is not None,
             )
         match_to_keyframes(db_path, names, poses, conf)
-    ids = image_ids_by_name(db_path)
-    frames = {fn: image_id for fn, (image_id, _) in frame_images(db_path).items()}
-    by_id = {ids[n]: n for n in names}
-    registrations: list[Registration] = []
-    localized: set[int] = set()
-    for model in np.unique(poses.model_id[poses.model_id >= 0]):
-        found: dict[int, Localization] = localize_images(
-            db_path,
-            [ids[n] for n in names],
-            poses,
-            frames,
-            camera,
-            conf,
-            estimate_focal=renderings.camera is None,
-            desc=f"localising renderings (model {model})",
-            model_ids=[int(model)],
-        )
-        localized.update(found)
-        registrations.append(
-            estimate_registration(
-                int(model),
-                [by_id[i] for i in found],
-                np.array([loc.T_world_cam[:3, 3] for loc in found.values()]).reshape(-1, 3),
-                np.array([centres[by_id[i]] for i in found]).reshape(-1, 3),
+        ids = image_ids_by_name(db_path)
+        frames = {fn: image_id for fn, (image_id, _) in frame_images(db_path).items()}
+        by_id = {ids[n]: n for n in names}
+        registrations: list[Registration] = []
+        localized: set[int] = set()
+        for model in np.unique(poses.model_id[poses.model_id >= 0]):
+            found: dict[int, Localization] = localize_images(
+                db_path,
+                [ids[n] for n in names],
+                poses,
+                frames,
+                camera,
                 conf,
+                estimate_focal=renderings.camera is None,
+                desc=f"localising renderings (model {model})",
+                model_ids=[int(model)],
             )
-        )
+            localized.update(found)
+            registrations.append(
+                estimate_registration(
+                    int(model),
+                    [by_id[i] for i in found],
+                    np.array([loc.T_world_cam[:3, 3] for loc in found.values()]).reshape(-1, 3),
+                    np.array([centres[by_id[i]] for i in found]).reshape(-1, 3),
+                    conf,
+                )
+            )
     report["localized"] = len(localized)
     report["models"] = [
         {
@@ -321,6 +329,9 @@ def register(
         )
     out = apply_registration(poses, registrations)
     assert out.sim3 is not None  # a model registered
+    dropped = poses.posed & ~out.posed
+    if dropped.any() and conf.localize:
+        out = relocalize_dropped(out, poses.frame_numbers[dropped], db_path, conf)
     log.info(
         "registered: %d renderings localised, residual %.3f m, scale %.4f",
         len(localized),
@@ -329,9 +340,50 @@ def register(
     )
     return dataclasses.replace(
         out,
-        report={**poses.report, "registration": report},
+        report={**out.report, "registration": report},
         timings={**poses.timings, "registration": time.perf_counter() - t},
     )
+
+
+def relocalize_dropped(
+    registered: ClipPoses, dropped: np.ndarray, db_path: Path, conf: SfMConfig
+) -> ClipPoses:
+    """Localise again, in the registered map, the frames whose model did not register.
+
+    Args:
+        registered: the poses after :func:`apply_registration` (scan frame).
+        dropped: ``(D,)`` frame numbers that lost their pose with their model.
+        db_path: the clip's database (its matches; new ones are added).
+        conf: the localisation settings.
+
+    Returns:
+        The poses with those frames (and any other unposed frame the new references reach)
+        localised; ``report["localization"]`` gains ``after_registration`` (how many frames
+        were dropped, the rounds' counts) and its ``unposed`` says, for every frame still
+        without a pose, why (a dropped one first says that its model did not register).
+    """
+    with writing_database(db_path):  # the new matches are kept for a rerun
+        out, again = localize_unregistered(registered, db_path, conf)
+    lost = {int(fn) for fn in dropped}
+    log.info(
+        "%d frames of models that did not register: %d localised in the registered map",
+        len(lost),
+        len(lost) - sum(int(fn) in lost for fn in again["unposed"]),
+    )
+    before = registered.report.get("localization") or {}
+    localization = {
+        **before,
+        "after_registration": {"dropped": len(lost), "rounds": again["rounds"]},
+        "unposed": {
+            fn: (
+                f"its model did not register to the scan, and in the registered map: {why}"
+                if int(fn) in lost
+                else why
+            )
+            for fn, why in again["unposed"].items()
+        },
+    }
+    return dataclasses.replace(out, report={**registered.report, "localization": localization})
 
 
 def _failed(poses: ClipPoses, failure: str, report: dict[str, Any], t: float) -> ClipPoses:

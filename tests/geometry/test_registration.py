@@ -3,6 +3,9 @@ applied to a clip's poses and points."""
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -104,3 +107,37 @@ def test_reference_renderings_of_a_list(tmp_path) -> None:
     np.testing.assert_array_equal(r.centres[1][1], [-1.5, 0.0, 2.0])
     assert r.camera is None and r.images_dir == tmp_path / "images"
     assert r.fingerprint() != ReferenceRenderings(r.images_dir, r.centres[:1]).fingerprint()
+
+
+def test_frames_of_a_model_that_did_not_register_are_localised_again(monkeypatch, tmp_path) -> None:
+    import egoloc.geometry.registration as registration
+
+    poses = _two_model_poses()
+    reg = Registration(0, TRUE, 0.01, ["a", "b", "c"], np.zeros(3), np.ones(3, bool))
+    failed = Registration(1, None, None, [], np.zeros(0), np.zeros(0, bool), "x")
+    dropped_out = apply_registration(poses, [reg, failed])
+    earlier = {"rounds": [{"targets": 2}], "unposed": {"3": "old reason"}}
+    dropped_out = dataclasses.replace(dropped_out, report={"localization": earlier, "models": 2})
+    calls = []
+
+    def localize(current, db_path, conf, matched_frames=()):
+        # frame 2 (of the model that did not register) is unposed in the registered map
+        calls.append((current.source.tolist(), db_path))
+        again = {"rounds": [{"targets": 2, "localized": 0}]}
+        again["unposed"] = {"2": "6 matches to map points", "3": "no posed frame"}
+        return current, again
+
+    monkeypatch.setattr(registration, "localize_unregistered", localize)
+    monkeypatch.setattr(registration, "writing_database", contextlib.nullcontext)
+    out = registration.relocalize_dropped(
+        dropped_out, np.array([2]), tmp_path / "database.db", SfMConfig()
+    )
+    assert calls == [(["mapper", "localized", "none", "none"], tmp_path / "database.db")]
+    loc = out.report["localization"]
+    assert out.report["models"] == 2 and loc["rounds"] == earlier["rounds"]
+    assert loc["after_registration"] == {"dropped": 1, "rounds": [{"targets": 2, "localized": 0}]}
+    assert loc["unposed"] == {
+        "2": "its model did not register to the scan, and in the registered map: "
+        "6 matches to map points",
+        "3": "no posed frame",
+    }

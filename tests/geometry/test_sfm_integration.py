@@ -22,7 +22,7 @@ from egoloc.geometry.clip_poses import pose_clip
 from egoloc.geometry.pose import rotation_angle_deg
 from egoloc.geometry.registration import ReferenceRenderings
 from egoloc.geometry.sfm.config import SfMConfig
-from egoloc.geometry.sfm.database import database_readable
+from egoloc.geometry.sfm.database import database_intact, database_readable
 from egoloc.geometry.sfm.reconstruction import reconstruct
 from egoloc.geometry.sfm.record import ClipPoses
 from egoloc.geometry.sim3 import Sim3
@@ -96,6 +96,9 @@ def test_poses_match_the_truth_after_registration(clip, tmp_path, monkeypatch) -
     assert np.median(np.abs(depth - true_depth) / true_depth) < 0.03
     for step in ("features", "matching", "mapping", "localization", "registration", "total"):
         assert poses.timings[step] >= 0.0
+    # the features and matches stay valid for a run with other settings: the registration's
+    # reads left the database as its seal says
+    assert database_intact(tmp_path / "sfm" / "database.db")
     # a second call reads the cache
     monkeypatch.setattr(clip_poses, "reconstruct", None)
     again = pose_clip(frames, renderings, tmp_path, CONF, camera)

@@ -178,7 +178,8 @@ def reconstruct(
     timings["mapping"] = steps.seconds("mapping")
 
     models = load_models(models_dir)
-    ids = frame_image_ids(db_path)
+    with writing_database(db_path):  # a read rewrites the file too (SQLite's write-ahead log)
+        ids = frame_image_ids(db_path)
     if not models:
         raise SfMFailure(
             f"the {conf.mapper} mapper reconstructed no model from {len(items)} frames"
