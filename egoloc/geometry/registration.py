@@ -328,10 +328,10 @@ def register(
             t,
         )
     out = apply_registration(poses, registrations)
-    assert out.sim3 is not None  # a model registered
     dropped = poses.posed & ~out.posed
     if dropped.any() and conf.localize:
         out = relocalize_dropped(out, poses.frame_numbers[dropped], db_path, conf)
+    assert out.sim3 is not None  # a model registered
     log.info(
         "registered: %d renderings localised, residual %.3f m, scale %.4f",
         len(localized),
