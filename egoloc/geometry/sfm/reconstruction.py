@@ -178,42 +178,43 @@ def reconstruct(
     timings["mapping"] = steps.seconds("mapping")
 
     models = load_models(models_dir)
-    with writing_database(db_path):  # a read rewrites the file too (SQLite's write-ahead log)
-        ids = frame_image_ids(db_path)
     if not models:
         raise SfMFailure(
             f"the {conf.mapper} mapper reconstructed no model from {len(items)} frames"
         )
-    t = time.perf_counter()
-    poses, model_report = merge_models(models, ids, camera)
-    timings["merging"] = time.perf_counter() - t
-    missing = sorted(set(frame_numbers.tolist()) - set(ids))
-    if missing:
-        log.warning(
-            "%d frames have no features in the database (unreadable?), e.g. %s",
-            len(missing),
-            missing[:5],
-        )
-    poses = assemble_poses(
-        frame_numbers, posed_frames(poses), poses.points3d, poses.point_model_id, poses.camera
-    )
-    n_mapper = int(np.sum(poses.source == "mapper"))
-    log.info(
-        "mapper: %d of %d frames posed in %d models", n_mapper, len(frame_numbers), len(models)
-    )
-    report: dict[str, Any] = {
-        "models": model_report,
-        "mapper_posed": n_mapper,
-        "frames_without_features": len(missing),
-    }
-    if conf.localize:
+    # a read rewrites the file too (SQLite folds its write-ahead log back in): one block seals
+    # the database after the reads and the localisation's matches (kept for a rerun)
+    with writing_database(db_path):
+        ids = frame_image_ids(db_path)
         t = time.perf_counter()
-        # the frames left out of the map were matched with their nearest map frames already
-        left_out = (frame_number(n) for n in set(ordered) - set(map_names))
-        matched = {fn for fn in left_out if fn is not None}
-        with writing_database(db_path):  # its matches to the map are kept for a rerun
+        poses, model_report = merge_models(models, ids, camera)
+        timings["merging"] = time.perf_counter() - t
+        missing = sorted(set(frame_numbers.tolist()) - set(ids))
+        if missing:
+            log.warning(
+                "%d frames have no features in the database (unreadable?), e.g. %s",
+                len(missing),
+                missing[:5],
+            )
+        poses = assemble_poses(
+            frame_numbers, posed_frames(poses), poses.points3d, poses.point_model_id, poses.camera
+        )
+        n_mapper = int(np.sum(poses.source == "mapper"))
+        log.info(
+            "mapper: %d of %d frames posed in %d models", n_mapper, len(frame_numbers), len(models)
+        )
+        report: dict[str, Any] = {
+            "models": model_report,
+            "mapper_posed": n_mapper,
+            "frames_without_features": len(missing),
+        }
+        if conf.localize:
+            t = time.perf_counter()
+            # the frames left out of the map were matched with their nearest map frames already
+            left_out = (frame_number(n) for n in set(ordered) - set(map_names))
+            matched = {fn for fn in left_out if fn is not None}
             poses, report["localization"] = localize_unregistered(poses, db_path, conf, matched)
-        timings["localization"] = time.perf_counter() - t
+            timings["localization"] = time.perf_counter() - t
     return dataclasses.replace(
         poses, timings=timings, report=report, settings_hash=settings_hash(key, mapping_key)
     )
