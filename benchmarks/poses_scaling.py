@@ -323,8 +323,12 @@ def run_peer(args: argparse.Namespace, frames: int) -> dict[str, Any]:
 def measured_with(args: argparse.Namespace, mode: str, frames: int) -> dict[str, Any]:
     """What a length's record depends on: the seed, the length, the threads, and this
     project's SfM settings or the peer's program."""
-    setup: dict[str, Any] = {"seed": args.seed, "mode": mode, "frames": frames}
-    setup["threads"] = args.threads
+    setup: dict[str, Any] = {
+        "seed": args.seed,
+        "mode": mode,
+        "frames": frames,
+        "threads": args.threads,
+    }
     if mode == "ours":
         setup["sfm"] = dataclasses.asdict(SfMConfig(num_threads=args.threads))
     else:

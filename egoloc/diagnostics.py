@@ -73,12 +73,16 @@ def track_recall(
     if not seen:
         return None
     candidates = [_covers(boxes[j].astype(np.float64), b.xyxy) for j, b in seen]
-    out: dict[str, Any] = {"frames": len(seen), "candidates": float(np.mean(candidates))}
-    out["lifted"] = None
-    if lifted is not None:
-        hits = [_covers(lifted.boxes[lifted.frames == b.frame_number], b.xyxy) for _, b in seen]
-        out["lifted"] = float(np.mean(hits))
-    return out
+    hits = (
+        None
+        if lifted is None
+        else [_covers(lifted.boxes[lifted.frames == b.frame_number], b.xyxy) for _, b in seen]
+    )
+    return {
+        "frames": len(seen),
+        "candidates": float(np.mean(candidates)),
+        "lifted": None if hits is None else float(np.mean(hits)),
+    }
 
 
 def _no_answer_class(reason: str | None) -> str:
