@@ -27,7 +27,12 @@ errors are measured after the least-squares similarity that best fits its camera
 the true ones (a fit that favours it; this project's errors come from its own registration).
 The benchmark installs nothing: without a ``colmap`` program (Debian: ``apt-get install
 colmap``) ``--peer`` stops at once and says so. ``speedup_vs_peer`` is the peer's
-``total_s`` over this project's at the longest length both ran.
+``total_s`` over this project's at the longest length both ran to the end.
+
+``--peer-budget-s S`` stops the peer at a length once it has run ``S`` seconds there: that
+length's record says where (``"stopped": {"step", "after_s"}``, no ``total_s``, no pose
+figures), and ``speedup_vs_peer_at_least`` gives ``after_s`` over this project's ``total_s``
+at the longest length stopped so: a lower bound, since the peer had not finished.
 
 Each length's record is kept in the work folder (``ours-N.json``, ``peer-N.json``) with the
 settings it was measured with; a later run with the same seed, threads and settings reuses it
@@ -79,6 +84,7 @@ log = logging.getLogger("egoloc.benchmarks.poses_scaling")
 
 LENGTHS = (300, 600, 1200, 2400)
 STEPS = ("features", "matching", "mapping", "merging", "localization", "registration")
+ERROR_KEYS = ("median_center_error_rel", "p90_center_error_rel", "median_rotation_error_deg")
 
 
 def world_of(frames: int) -> WorldSettings:
@@ -102,6 +108,11 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument("--peer", action="store_true", help="also run EgoLoc's COLMAP 3.8 commands")
     p.add_argument("--peer-max-frames", type=int, default=1200, help="longest clip for the peer")
     p.add_argument("--colmap", default="colmap", help="the peer's COLMAP program")
+    p.add_argument(
+        "--peer-budget-s",
+        type=float,
+        help="stop the peer at a length after this many seconds (its time is then a lower bound)",
+    )
     p.add_argument("--fresh", action="store_true", help="measure lengths already measured again")
     # one length in this process (the parent runs each length through this)
     p.add_argument("--one", choices=("ours", "peer"), help=argparse.SUPPRESS)
@@ -134,9 +145,7 @@ def errors_against_truth(
         (``None`` each when no frame is posed).
     """
     if len(T_world_cam) == 0:
-        return dict.fromkeys(
-            ("median_center_error_rel", "p90_center_error_rel", "median_rotation_error_deg")
-        )
+        return dict.fromkeys(ERROR_KEYS)
     if align:
         sim = estimate_sim3(camera_center(T_world_cam), camera_center(T_true))
         T_world_cam = sim.apply_pose(T_world_cam)
@@ -263,6 +272,29 @@ def peer_commands(
     ]  # fmt: skip
 
 
+def run_steps(
+    commands: Sequence[tuple[str, list[str]]], budget_s: float | None
+) -> tuple[dict[str, float], dict[str, Any] | None]:
+    """Run the ``(step, argv)`` commands in turn: the seconds of each step, and ``None``, or,
+    when ``budget_s`` ran out first, ``{"step", "after_s"}`` for the step that was stopped
+    (its seconds so far are in the first dict)."""
+    steps: dict[str, float] = {}
+    start = time.perf_counter()
+    for step, argv in commands:
+        t = time.perf_counter()
+        left = None if budget_s is None else max(budget_s - (t - start), 0.0)
+        try:
+            done = subprocess.run(argv, capture_output=True, text=True, timeout=left)
+        except subprocess.TimeoutExpired:  # subprocess.run has killed it
+            steps[step] = time.perf_counter() - t
+            return steps, {"step": step, "after_s": time.perf_counter() - start}
+        steps[step] = time.perf_counter() - t
+        if done.returncode != 0:
+            tail = done.stderr.strip()[-400:]
+            raise RuntimeError(f"the peer's {step} ({argv[1]}) failed: {tail}")
+    return steps, None
+
+
 def run_peer(args: argparse.Namespace, frames: int) -> dict[str, Any]:
     """Pose the clip of one length with EgoLoc's COLMAP commands; errors after a fit to the
     true centres (the largest model: COLMAP's mapper may split the clip)."""
@@ -285,13 +317,11 @@ def run_peer(args: argparse.Namespace, frames: int) -> dict[str, Any]:
         os.symlink(Path(path).resolve(), images / name)
         names[name] = fn
     (work / "sparse").mkdir()
-    steps: dict[str, float] = {}
-    for step, argv in peer_commands(args.colmap, work, images, camera, args.threads):
-        t = time.perf_counter()
-        done = subprocess.run(argv, capture_output=True, text=True)
-        steps[step] = time.perf_counter() - t
-        if done.returncode != 0:
-            raise RuntimeError(f"the peer's {argv[1]} failed: {done.stderr.strip()[-400:]}")
+    commands = peer_commands(args.colmap, work, images, camera, args.threads)
+    steps, stopped = run_steps(commands, args.peer_budget_s)
+    if stopped is not None:
+        none = dict.fromkeys(("posed_fraction", *ERROR_KEYS, "models"))
+        return {"frames": frames, "total_s": None, "s_per_step": steps, "stopped": stopped, **none}
     best: dict[str, np.ndarray] = {}
     for model in sorted((work / "sparse").iterdir()):
         text = work / "text" / model.name
@@ -333,6 +363,7 @@ def measured_with(args: argparse.Namespace, mode: str, frames: int) -> dict[str,
         setup["sfm"] = dataclasses.asdict(SfMConfig(num_threads=args.threads))
     else:
         setup["colmap"] = args.colmap
+        setup["budget_s"] = args.peer_budget_s
     normalised: dict[str, Any] = json.loads(json.dumps(setup))  # tuples as JSON reads them
     return normalised
 
@@ -386,6 +417,27 @@ def time_exponent(records: Sequence[dict[str, Any]]) -> float | None:
     return math.log(b["total_s"] / a["total_s"]) / math.log(b["frames"] / a["frames"])
 
 
+def speedups(ours: Sequence[dict[str, Any]], peer: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """``speedup_vs_peer``: the peer's ``total_s`` over ours at the longest length the peer
+    finished; ``speedup_vs_peer_at_least``: ``{"frames", "value"}``, the peer's seconds until
+    its budget stopped it over our ``total_s``, at the longest length it was stopped at.
+    Either is ``None`` where there is no such length that both ran."""
+    ours_total = {r["frames"]: r["total_s"] for r in ours}
+    both = [r for r in peer if r["frames"] in ours_total]
+    done = [r for r in both if r.get("stopped") is None]
+    cut = [r for r in both if r.get("stopped") is not None]
+    out: dict[str, Any] = {"speedup_vs_peer": None, "speedup_vs_peer_at_least": None}
+    if done:
+        out["speedup_vs_peer"] = done[-1]["total_s"] / ours_total[done[-1]["frames"]]
+    if cut:
+        n = cut[-1]["frames"]
+        out["speedup_vs_peer_at_least"] = {
+            "frames": n,
+            "value": cut[-1]["stopped"]["after_s"] / ours_total[n],
+        }
+    return out
+
+
 def table(name: str, records: Sequence[dict[str, Any]]) -> str:
     """A plain-text table of one configuration's lengths."""
     head = ["frames", *STEPS[:3], "total_s", "rss_mb", "posed", "c_err_med", "c_err_p90", "rot"]
@@ -436,19 +488,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.peer:
         peer_lengths = [n for n in args.lengths if n <= args.peer_max_frames]
         peer = [run_child(args, "peer", n) for n in peer_lengths]
-        longest = peer_lengths[-1] if peer_lengths else None
-        ours_at = next((r for r in ours if r["frames"] == longest), None)
         result["peer"] = {
             "commands": "COLMAP 3.8: feature_extractor, sequential_matcher (no loop "
             "detection), mapper",
+            "budget_s": args.peer_budget_s,
             "lengths": peer,
-            "time_exponent": time_exponent(peer),
+            "time_exponent": time_exponent([r for r in peer if r.get("stopped") is None]),
         }
-        result["speedup_vs_peer"] = (
-            peer[-1]["total_s"] / ours_at["total_s"] if peer and ours_at else None
-        )
+        result |= speedups(ours, peer)
         print(table("peer (EgoLoc's COLMAP commands)", peer))
-        print(f"speedup_vs_peer at {longest} frames: {result['speedup_vs_peer']}")
+        for r in peer:
+            if r.get("stopped"):
+                where = f"{r['stopped']['step']} after {r['stopped']['after_s']:.0f} s"
+                print(f"peer at {r['frames']} frames: stopped by the budget in {where}")
+        print(f"speedup_vs_peer: {result['speedup_vs_peer']}")
+        print(f"speedup_vs_peer_at_least: {result['speedup_vs_peer_at_least']}")
     print(f"time_exponent: {result['time_exponent']}")
     write_json(args.json, result)
     print(json.dumps({"json": str(args.json)}))

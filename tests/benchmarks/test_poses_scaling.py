@@ -4,6 +4,7 @@ peer's COLMAP text model."""
 from __future__ import annotations
 
 import importlib.util
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -81,7 +82,7 @@ def test_time_exponent_is_the_log_log_slope():
 def test_a_length_measured_with_the_same_settings_is_reused_and_only_then(tmp_path):
     import argparse
 
-    args = argparse.Namespace(seed=11, threads=2, colmap="colmap")
+    args = argparse.Namespace(seed=11, threads=2, colmap="colmap", peer_budget_s=None)
     setup = bench.measured_with(args, "ours", 1200)
     assert setup["sfm"]["num_threads"] == 2 and setup["frames"] == 1200
     path = tmp_path / "ours-1200.json"
@@ -92,10 +93,42 @@ def test_a_length_measured_with_the_same_settings_is_reused_and_only_then(tmp_pa
     assert again is not None and again["reused"] and again["total_s"] == 410.0
     assert bench.earlier_record(path, setup, fresh=True) is None
     other = bench.measured_with(
-        argparse.Namespace(seed=11, threads=1, colmap="colmap"), "ours", 1200
+        argparse.Namespace(seed=11, threads=1, colmap="colmap", peer_budget_s=None), "ours", 1200
     )
     assert bench.earlier_record(path, other, fresh=False) is None
     peer = bench.measured_with(args, "peer", 1200)
     assert "sfm" not in peer and bench.earlier_record(path, peer, fresh=False) is None
+    budgeted = bench.measured_with(argparse.Namespace(**{**vars(args), "peer_budget_s": 60.0}),
+                                   "peer", 1200)  # fmt: skip
+    assert budgeted != peer  # a record stopped by a budget is not the full measurement
     path.write_text('{"frames": 1200, "total')  # cut short
     assert bench.earlier_record(path, setup, fresh=False) is None
+
+
+def test_the_budget_stops_the_step_it_runs_out_in():
+    quick = [sys.executable, "-c", "pass"]
+    slow = [sys.executable, "-c", "import time; time.sleep(60)"]
+    steps, stopped = bench.run_steps([("features", quick), ("matching", slow),
+                                      ("mapping", quick)], budget_s=1.0)  # fmt: skip
+    assert stopped is not None and stopped["step"] == "matching"
+    assert 1.0 <= stopped["after_s"] < 30.0  # killed at the budget, not after the sleep
+    assert sorted(steps) == ["features", "matching"]  # mapping never started
+    steps, stopped = bench.run_steps([("features", quick), ("mapping", quick)], budget_s=None)
+    assert stopped is None and sorted(steps) == ["features", "mapping"]
+    failing = [sys.executable, "-c", "import sys; sys.exit('no database')"]
+    with pytest.raises(RuntimeError, match="matching.*no database"):
+        bench.run_steps([("matching", failing)], budget_s=None)
+
+
+def test_speedups_full_and_lower_bound():
+    ours = [{"frames": 300, "total_s": 500.0}, {"frames": 1200, "total_s": 400.0},
+            {"frames": 2400, "total_s": 450.0}]  # fmt: skip
+    peer = [
+        {"frames": 300, "total_s": 1250.0, "stopped": None},
+        {"frames": 1200, "total_s": None, "stopped": {"step": "mapping", "after_s": 2400.0}},
+    ]
+    out = bench.speedups(ours, peer)
+    assert out["speedup_vs_peer"] == pytest.approx(2.5)  # at 300, the longest it finished
+    assert out["speedup_vs_peer_at_least"] == {"frames": 1200, "value": pytest.approx(6.0)}
+    assert bench.speedups(ours, peer[:1])["speedup_vs_peer_at_least"] is None
+    assert bench.speedups(ours, [])["speedup_vs_peer"] is None
