@@ -5,8 +5,9 @@ world of one room and one clip of that length (medium difficulty, the default fr
 walk wanders the room and comes back to places it saw) is made from ``--seed``, and the clip
 is posed by the default configuration with the dataset's intrinsics
 (:func:`egoloc.geometry.clip_poses.pose_clip`: features, matching, mapping, localisation of
-the frames the mapper left out, registration to the scan by its reference renderings). Each
-length runs in a process of its own, so its peak memory is its own. Per length:
+the frames the mapper left out, registration to the scan by its reference renderings), from
+an empty folder (the stage's caches of an earlier run are removed first). Each length runs in
+a process of its own, so its peak memory is its own. Per length:
 
 - ``total_s`` and ``s_per_step`` (features, matching, mapping, merging, localization,
   registration, total; seconds on this machine with ``--threads`` threads);
@@ -178,14 +179,10 @@ def run_ours(args: argparse.Namespace, frames: int) -> dict[str, Any]:
     r = manifest.renderings[truth.scan_uid]
     renderings = ReferenceRenderings(r.images_dir, tuple(load_renderings(r.list_path)), camera)
     conf = SfMConfig(num_threads=args.threads)
-    poses = pose_clip(
-        clip_frames(manifest.frames, clip_uid),
-        renderings,
-        args.work / f"poses-{frames}",
-        conf,
-        camera,
-        overwrite=True,
-    )
+    work = args.work / f"poses-{frames}"
+    if work.exists():  # the stage's caches of an earlier run would be timed, not the stage
+        shutil.rmtree(work)
+    poses = pose_clip(clip_frames(manifest.frames, clip_uid), renderings, work, conf, camera)
     rows = np.flatnonzero(poses.posed) if poses.registered else np.zeros(0, dtype=int)
     errors = errors_against_truth(
         poses.T_world_cam[rows],
