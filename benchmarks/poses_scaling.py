@@ -380,6 +380,16 @@ def earlier_record(path: Path, setup: dict[str, Any], fresh: bool) -> dict[str, 
     return {**earlier, "reused": True}
 
 
+def child_args(args: argparse.Namespace, mode: str, frames: int, out: Path) -> list[str]:
+    """The command-line arguments of the process that measures one length: every setting
+    its record depends on (:func:`measured_with`), the length and where to write."""
+    argv = ["--seed", str(args.seed), "--json", str(args.json), "--work", str(args.work)]
+    argv += ["--threads", str(args.threads), "--colmap", args.colmap]
+    if args.peer_budget_s is not None:
+        argv += ["--peer-budget-s", str(args.peer_budget_s)]
+    return [*argv, "--one", mode, "--length", str(frames), "--out", str(out)]
+
+
 def run_child(args: argparse.Namespace, mode: str, frames: int) -> dict[str, Any]:
     """Run one length in a process of its own; its record with ``peak_rss_mb`` added (the
     record of an earlier run with the same settings, unless ``--fresh``)."""
@@ -389,9 +399,7 @@ def run_child(args: argparse.Namespace, mode: str, frames: int) -> dict[str, Any
     if earlier is not None:
         log.info("%s: %d frames: reusing %s", mode, frames, out)
         return earlier
-    argv = [sys.executable, __file__, "--seed", str(args.seed), "--json", str(args.json)]
-    argv += ["--work", str(args.work), "--threads", str(args.threads), "--colmap", args.colmap]
-    argv += ["--one", mode, "--length", str(frames), "--out", str(out)]
+    argv = [sys.executable, __file__, *child_args(args, mode, frames, out)]
     log.info("%s: %d frames", mode, frames)
     proc = subprocess.Popen(argv)
     _, status, usage = os.wait4(proc.pid, 0)

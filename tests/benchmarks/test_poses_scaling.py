@@ -132,3 +132,15 @@ def test_speedups_full_and_lower_bound():
     assert out["speedup_vs_peer_at_least"] == {"frames": 1200, "value": pytest.approx(6.0)}
     assert bench.speedups(ours, peer[:1])["speedup_vs_peer_at_least"] is None
     assert bench.speedups(ours, [])["speedup_vs_peer"] is None
+
+
+def test_the_measuring_process_gets_every_setting_its_record_depends_on(tmp_path):
+    argv = ["--seed", "11", "--json", str(tmp_path / "s.json"), "--peer", "--peer-budget-s", "60"]
+    args = bench.parse_args(argv)
+    out = tmp_path / "peer-1200.json"
+    child = bench.parse_args(bench.child_args(args, "peer", 1200, out))
+    assert (child.one, child.length, child.out) == ("peer", 1200, out)
+    assert bench.measured_with(child, "peer", 1200) == bench.measured_with(args, "peer", 1200)
+    assert child.peer_budget_s == 60.0
+    unbudgeted = bench.parse_args(bench.child_args(bench.parse_args(argv[:4]), "ours", 300, out))
+    assert unbudgeted.peer_budget_s is None
