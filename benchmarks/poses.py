@@ -6,15 +6,18 @@ with :func:`egoloc.geometry.clip_poses.pose_clip` (the dataset's intrinsics, or
 ``--self-calibrate``) and registered to the scan with the reference renderings only; the
 poses are then compared with the true ones. Over all frames of all clips it reports:
 
-- ``posed_fraction_mapper``: frames posed by the mapper; ``posed_fraction``: frames with a
-  pose of any source (mapper or localised);
+- ``posed_fraction_mapper``: frames posed by the mapper (its extension over the frames left
+  unposed included); ``posed_fraction``: frames with a pose of any source (mapper or
+  localised);
 - ``median_center_error_rel``, ``p90_center_error_rel``: camera-centre error over the room
   size (the room's largest dimension), over the posed frames of registered clips;
 - ``median_rotation_error_deg``: rotation error of the same frames;
 - ``s_per_frame``: seconds per frame of each step (calibration, features, matching, mapping,
-  merging, localisation, registration, total), on this machine with ``--threads`` threads;
-- per clip: the same figures, the registration residual, any failure and ``unposed``: each
-  frame left without a pose, with why it could not be localised.
+  merging, localisation, extension, registration, total), on this machine with ``--threads``
+  threads;
+- per clip: the same figures, the registration residual, any failure, ``unposed``: each
+  frame left without a pose, with why it could not be localised, and ``extension``: how many
+  frames were unposed after the first localisation and after the extension.
 
 Usage::
 
@@ -150,6 +153,12 @@ def run(args: argparse.Namespace, work: Path) -> dict[str, Any]:
                 "failure": poses.failure,
                 # each frame left unposed, with why it could not be localised
                 "unposed": ((poses.report or {}).get("localization") or {}).get("unposed", {}),
+                # frames unposed after the first localisation, and after the extension
+                "extension": {
+                    k: v
+                    for k, v in (poses.report or {}).get("extension", {}).items()
+                    if k != "models"
+                },  # fmt: skip
                 "timings_s": poses.timings,
             }
         )

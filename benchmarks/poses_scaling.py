@@ -10,7 +10,7 @@ an empty folder (the stage's caches of an earlier run are removed first). Each l
 a process of its own, so its peak memory is its own. Per length:
 
 - ``total_s`` and ``s_per_step`` (features, matching, mapping, merging, localization,
-  registration, total; seconds on this machine with ``--threads`` threads);
+  extension when it ran, registration; seconds on this machine with ``--threads`` threads);
 - ``peak_rss_mb``: the peak resident memory of that process (and of any child it ran);
 - ``posed_fraction``; ``median_center_error_rel``, ``p90_center_error_rel``: camera-centre
   error over the room's largest dimension; ``median_rotation_error_deg`` (posed frames of a
@@ -84,7 +84,7 @@ from egoloc.utils.io import read_json, write_json
 log = logging.getLogger("egoloc.benchmarks.poses_scaling")
 
 LENGTHS = (300, 600, 1200, 2400)
-STEPS = ("features", "matching", "mapping", "merging", "localization", "registration")
+STEPS = ("features", "matching", "mapping", "merging", "localization", "extension", "registration")
 ERROR_KEYS = ("median_center_error_rel", "p90_center_error_rel", "median_rotation_error_deg")
 
 

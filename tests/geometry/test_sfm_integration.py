@@ -4,6 +4,7 @@ cannot register, per-clip failures, caching and resuming after an interrupted ru
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import shutil
@@ -226,3 +227,24 @@ def test_a_corrupt_database_is_rebuilt_on_rerun(clip, tmp_path, caplog) -> None:
     fourth = reconstruct(frames[:25], tmp_path, CONF, camera)
     np.testing.assert_array_equal(fourth.source, third.source)
     assert fourth.timings["mapping"] == third.timings["mapping"]
+
+
+def test_frames_localisation_refuses_are_posed_by_the_mapper_extended(clip, tmp_path) -> None:
+    """Localisation refuses every frame the mapper left out (a bar it cannot reach): the
+    mapper, continued from its model over them, poses them as well as its own; the grown
+    model is cached, and with the extension off they stay unposed."""
+    frames, _, camera, truth = clip
+    conf = SfMConfig(max_num_features=2048, map_every=2, loc_min_inliers=100_000)
+    poses = reconstruct(frames, tmp_path, conf, camera)
+    ext = poses.report["extension"]
+    assert ext["unposed_before"] == 20 and ext["unposed_after"] == 0
+    assert poses.posed.all() and set(poses.source) == {"mapper"}
+    G = truth.T_world_cam[poses.frame_numbers]
+    sim3 = _align(poses.T_world_cam, G)
+    centre = np.linalg.norm(sim3.apply_pose(poses.T_world_cam)[:, :3, 3] - G[:, :3, 3], axis=1)
+    assert np.median(centre) / truth.room_size.max() < 0.005
+    again = reconstruct(frames, tmp_path, conf, camera)  # the grown model read back
+    assert again.timings["extension"] == poses.timings["extension"]
+    np.testing.assert_allclose(again.T_world_cam, poses.T_world_cam)
+    off = reconstruct(frames, tmp_path, dataclasses.replace(conf, extend=False), camera)
+    assert "extension" not in off.report and off.posed.sum() == 20

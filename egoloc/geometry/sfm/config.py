@@ -109,6 +109,12 @@ class SfMConfig:
     loc_max_error: float = 8.0  # pixels
     loc_min_tri_angle: float = 2.0  # degrees: parallax of points triangulated for localisation
     loc_tri_max_error: float = 4.0  # pixels: their reprojection error in every reference
+    # extension: frames still unposed after localisation are registered by the incremental
+    # mapper continued from the largest model (the localisation's matches help it, its bundle
+    # adjustment keeps them consistent), with looser registration thresholds than mapping's
+    extend: bool = True
+    extend_min_num_inliers: int = 8
+    extend_min_inlier_ratio: float = 0.1
     # self-calibration (egoloc.geometry.calibration)
     calib_num_frames: int = 100
     calib_min_sharpness: float = 100.0  # variance of the Laplacian

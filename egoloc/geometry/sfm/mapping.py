@@ -1,14 +1,15 @@
 """Mapping of a clip's matched images with COLMAP's incremental (the paper's settings) or
-global mapper, every model kept (:func:`run_mapping`), and their merge into one result: models
-that share registered frames are aligned into the largest one, the others stay separate, told
-apart by ``model_id`` (:func:`merge_models`).
+global mapper, every model kept (:func:`run_mapping`); the incremental mapper continued from
+the largest model over frames left unposed (:func:`extend_model`); and the models' merge into
+one result: models that share registered frames are aligned into the largest one, the others
+stay separate, told apart by ``model_id`` (:func:`merge_models`).
 """
 
 from __future__ import annotations
 
 import os
 import shutil
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -75,6 +76,27 @@ def _mapping_options_global(
     return opts
 
 
+def _write_mapped(
+    out_dir: Path, mapper: Callable[[Path], dict[int, pycolmap.Reconstruction]]
+) -> list[pycolmap.Reconstruction]:
+    """Run ``mapper`` (its output folder as argument) in a scratch folder and write the
+    models it returns atomically to ``out_dir/<k>``, largest first; they are returned in that
+    order."""
+    tmp = out_dir.with_name(out_dir.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    with colmap_quiet():
+        models = mapper(tmp / "raw")
+    ordered = sorted(models.values(), key=lambda r: -r.num_reg_images())
+    shutil.rmtree(tmp / "raw", ignore_errors=True)
+    for k, rec in enumerate(ordered):
+        (tmp / str(k)).mkdir()
+        rec.write(tmp / str(k))
+    shutil.rmtree(out_dir, ignore_errors=True)
+    os.replace(tmp, out_dir)
+    return ordered
+
+
 def run_mapping(
     db_path: Path,
     image_dir: Path,
@@ -90,29 +112,47 @@ def run_mapping(
         refine_intrinsics: refine focal length and distortion (unknown intrinsics); known
             intrinsics are held fixed.
     """
-    tmp = out_dir.with_name(out_dir.name + ".tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
     pycolmap.set_random_seed(conf.seed)
-    with colmap_quiet():
-        if conf.mapper == "incremental":
-            incremental = _mapping_options_incremental(conf, names, refine_intrinsics)
-            models = pycolmap.incremental_mapping(db_path, image_dir, tmp / "raw", incremental)
-        else:
-            global_ = _mapping_options_global(conf, names, refine_intrinsics)
-            models = pycolmap.global_mapping(db_path, image_dir, tmp / "raw", global_)
-    ordered = sorted(models.values(), key=lambda r: -r.num_reg_images())
-    shutil.rmtree(tmp / "raw", ignore_errors=True)
-    for k, rec in enumerate(ordered):
-        (tmp / str(k)).mkdir()
-        rec.write(tmp / str(k))
-    shutil.rmtree(out_dir, ignore_errors=True)
-    os.replace(tmp, out_dir)
-    return ordered
+    if conf.mapper == "incremental":
+        incremental = _mapping_options_incremental(conf, names, refine_intrinsics)
+        return _write_mapped(
+            out_dir, lambda raw: pycolmap.incremental_mapping(db_path, image_dir, raw, incremental)
+        )
+    global_ = _mapping_options_global(conf, names, refine_intrinsics)
+    return _write_mapped(
+        out_dir, lambda raw: pycolmap.global_mapping(db_path, image_dir, raw, global_)
+    )
+
+
+def extend_model(
+    db_path: Path,
+    image_dir: Path,
+    names: Sequence[str],
+    model_dir: Path,
+    out_dir: Path,
+    conf: SfMConfig,
+    refine_intrinsics: bool,
+) -> list[pycolmap.Reconstruction]:
+    """Continue the incremental mapper from the model in ``model_dir`` over the images
+    ``names`` (its own and those to add), registering new ones with
+    ``conf.extend_min_num_inliers`` and ``conf.extend_min_inlier_ratio``; the grown model is
+    written atomically to ``out_dir/0`` and returned in a list (empty when the mapper gave
+    none)."""
+    opts = _mapping_options_incremental(conf, names, refine_intrinsics)
+    opts.multiple_models = False
+    opts.mapper.abs_pose_min_num_inliers = conf.extend_min_num_inliers
+    opts.mapper.abs_pose_min_inlier_ratio = conf.extend_min_inlier_ratio
+    pycolmap.set_random_seed(conf.seed)
+    return _write_mapped(
+        out_dir,
+        lambda raw: pycolmap.incremental_mapping(
+            db_path, image_dir, raw, opts, input_path=model_dir
+        ),
+    )
 
 
 def load_models(out_dir: Path) -> list[pycolmap.Reconstruction]:
-    """The models :func:`run_mapping` wrote, largest first."""
+    """The models :func:`run_mapping` or :func:`extend_model` wrote, largest first."""
     if not out_dir.is_dir():
         return []
     ks = sorted(int(p.name) for p in out_dir.iterdir() if p.name.isdigit())

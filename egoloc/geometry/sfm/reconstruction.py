@@ -22,7 +22,11 @@ It chains small steps, each a helper of its own:
 6. :func:`~egoloc.geometry.sfm.localization.localize_unregistered`: frames the mapper left
    out are posed against the map through their matches with the nearest posed frames; those
    it cannot place so are matched, wherever they may be looking, to keyframes of the whole
-   clip (:func:`~egoloc.geometry.sfm.matching.match_to_keyframes`) and tried again.
+   clip (:func:`~egoloc.geometry.sfm.matching.match_to_keyframes`) and tried again;
+7. :func:`~egoloc.geometry.sfm.mapping.extend_model` (``extend``): when frames are still
+   unposed, the incremental mapper goes on from the largest model over them (with the
+   matches localisation added, and looser registration thresholds), the models are merged
+   again with the grown one first, and the frames still left are localised again.
 
 Resuming: ``work_dir/state.json`` (:class:`~egoloc.geometry.sfm.steps.StepLog`) records each
 step done with the hash of the settings it used. Other frames, intrinsics or feature settings
@@ -61,7 +65,7 @@ from egoloc.geometry.sfm.database import (
 )
 from egoloc.geometry.sfm.features import extract_features, initial_camera
 from egoloc.geometry.sfm.localization import localize_unregistered
-from egoloc.geometry.sfm.mapping import load_models, merge_models, run_mapping
+from egoloc.geometry.sfm.mapping import extend_model, load_models, merge_models, run_mapping
 from egoloc.geometry.sfm.matching import (
     choose_map_frames,
     map_frame_pairs,
@@ -83,14 +87,14 @@ def _prepare_database(steps: StepLog, db_path: Path, mapping_key: str) -> None:
     if db_path.exists() and (not steps.done("features") or not database_intact(db_path)):
         log.warning("%s: incomplete, unreadable or damaged database, rebuilding it", db_path)
         remove_database(db_path)
-        steps.forget("features", "matching", "mapping")
+        steps.forget("features", "matching", "mapping", "extension")
     elif db_path.exists() and not (
         steps.done("matching", mapping_key) and steps.done("mapping", mapping_key)
     ):
         with writing_database(db_path), open_database(db_path) as db:
             db.clear_matches()
             db.clear_two_view_geometries()
-        steps.forget("matching", "mapping")
+        steps.forget("matching", "mapping", "extension")
 
 
 def reconstruct(
@@ -215,6 +219,40 @@ def reconstruct(
             matched = {fn for fn in left_out if fn is not None}
             poses, report["localization"] = localize_unregistered(poses, db_path, conf, matched)
             timings["localization"] = time.perf_counter() - t
+            unposed = {int(fn) for fn in poses.frame_numbers[~poses.posed]}
+            names = [n for n in ordered if frame_number(n) in unposed]
+            # the mapper can add only frames with keypoints enough for a pose
+            counts = keypoint_counts(db_path, names)
+            grow = [
+                n for n, c in zip(names, counts, strict=True) if c >= conf.extend_min_num_inliers
+            ]
+            if conf.extend and grow:
+                t = time.perf_counter()
+                ext_key = conf.fingerprint(key, mapping_key)
+                if not steps.done("extension", ext_key):
+                    extend_model(db_path, image_dir, sorted({*map_names, *grow}), models_dir / "0",
+                                 work_dir / "extended", conf, camera is None)  # fmt: skip
+                    steps.mark("extension", time.perf_counter() - t, ext_key)
+                timings["extension"] = steps.seconds("extension")
+                extended = load_models(work_dir / "extended")
+                merge_report: list[dict[str, Any]] = []
+                if extended:  # the grown model first, the mapper's after it for what it lost
+                    t = time.perf_counter()
+                    merged, merge_report = merge_models([*extended, *models], ids, camera)
+                    poses = assemble_poses(frame_numbers, posed_frames(merged), merged.points3d,
+                                           merged.point_model_id, merged.camera)  # fmt: skip
+                    poses, report["localization"] = localize_unregistered(
+                        poses, db_path, conf, matched
+                    )
+                    timings["localization"] += time.perf_counter() - t
+                left = int(np.sum(~poses.posed))
+                report["extension"] = {
+                    "unposed_before": len(unposed),
+                    "unposed_after": left,
+                    "models": merge_report,
+                }
+                log.info("extension: %d of %d frames unposed after localisation posed",
+                         len(unposed) - left, len(unposed))  # fmt: skip
     return dataclasses.replace(
         poses, timings=timings, report=report, settings_hash=settings_hash(key, mapping_key)
     )
