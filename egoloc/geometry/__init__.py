@@ -23,7 +23,12 @@ from egoloc.geometry.pose import (
     scan_to_annotation,
     transform_points,
 )
-from egoloc.geometry.sim3 import Sim3, estimate_sim3, estimate_sim3_ransac
+from egoloc.geometry.sim3 import (
+    Sim3,
+    estimate_sim3,
+    estimate_sim3_from_poses,
+    estimate_sim3_ransac,
+)
 
 __all__ = [
     "AGGREGATIONS",
@@ -37,6 +42,7 @@ __all__ = [
     "box_center",
     "camera_center",
     "estimate_sim3",
+    "estimate_sim3_from_poses",
     "estimate_sim3_ransac",
     "invert_pose",
     "look_at",

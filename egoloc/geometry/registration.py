@@ -8,12 +8,16 @@ in each model of the reconstruction like an unregistered frame
 2D-3D correspondences; the focal length is estimated when the renderings' intrinsics are
 unknown). A robust Sim3 from the localised centres to the given ones (RANSAC,
 ``SfMConfig.reg_max_error`` metres) then maps poses and points to the scan frame; the residual
-is the RMS distance over its inliers. A model of the clip registered by fewer than
-``SfMConfig.reg_min_renderings`` renderings is not registered: when no model is, the clip's
-registration fails (its poses stay in reconstruction units, ``failure`` says why); when
-another model is, its frames lose their poses (they are in no common frame) and are localised
-again in the registered map like any unposed frame (:func:`relocalize_dropped`); those that
-cannot be are listed with why in ``report["localization"]["unposed"]``.
+is the RMS distance over its inliers. A model localising fewer than
+``SfMConfig.reg_min_renderings`` renderings has no Sim3 of its own; it joins the registered
+map through the renderings localised both in it and in a registered model, whose whole poses
+(orientation too) fix a Sim3 from two of them (:func:`join_registration`). A model that neither
+registers nor joins is not registered: when no model is, the clip's registration fails (its
+poses stay in reconstruction units, ``failure`` says why); when another model is, its frames
+lose their poses (they are in no common frame). They, and after a join the frames still
+unposed, are localised again in the registered map like any unposed frame
+(:func:`relocalize_in_registered_map`); those that cannot be are listed with why in
+``report["localization"]["unposed"]``.
 
 Rendering images appear in the clip's database as ``renderings/<name>``.
 """
@@ -49,7 +53,7 @@ from egoloc.geometry.sfm.localization import (
 )
 from egoloc.geometry.sfm.matching import match_to_keyframes
 from egoloc.geometry.sfm.record import ClipPoses
-from egoloc.geometry.sim3 import Sim3, estimate_sim3_ransac
+from egoloc.geometry.sim3 import Sim3, estimate_sim3_from_poses, estimate_sim3_ransac
 
 log = logging.getLogger("egoloc.registration")
 
@@ -92,6 +96,8 @@ class Registration:
         errors: their centre errors after the Sim3, metres, shape ``(R,)``.
         inliers: which of them the Sim3 fits, shape ``(R,)``.
         failure: why it failed, in words.
+        joined_to: the registered model it was joined to through shared renderings (then
+            ``names`` are those renderings), ``None`` when registered by its own.
     """
 
     model_id: int
@@ -101,6 +107,7 @@ class Registration:
     errors: np.ndarray
     inliers: np.ndarray
     failure: str | None = None
+    joined_to: int | None = None
 
 
 def _rendering_items(renderings: ReferenceRenderings) -> tuple[list[tuple[str, Path]], int]:
@@ -184,10 +191,73 @@ def estimate_registration(
     return Registration(model_id, sim3, residual, names, errors, inliers)
 
 
+def join_registration(
+    failed: Registration,
+    own: dict[str, np.ndarray],
+    registered: Sequence[tuple[Registration, dict[str, np.ndarray]]],
+    conf: SfMConfig,
+) -> Registration:
+    """Join a model that did not register to the scan frame through renderings localised both
+    in it and in a registered model.
+
+    Each shared rendering (one the registered model's Sim3 fits) is posed in both worlds,
+    orientation included, so two of them fix the Sim3
+    (:func:`~egoloc.geometry.sim3.estimate_sim3_from_poses`) where the centres alone need
+    ``reg_min_renderings``. Every shared rendering must agree with it: its centre within
+    ``conf.reg_max_error`` metres and its orientation within ``conf.reg_join_max_angle``
+    degrees; and their centres must spread at least ``conf.reg_join_min_baseline`` metres (the
+    scale rests on that spread).
+
+    Args:
+        failed: the model's registration that found no Sim3.
+        own: ``name -> T_world_cam (4, 4)`` of the renderings localised in that model.
+        registered: each registered model's registration, with its renderings' poses (its
+            own world).
+        conf: the thresholds above.
+
+    Returns:
+        The joined registration (``joined_to`` set), or ``failed`` with the reason the join
+        was refused added to its ``failure``.
+    """
+    for reg, theirs in registered:
+        trusted = {n for n, inlier in zip(reg.names, reg.inliers, strict=True) if inlier}
+        shared = sorted(set(own) & set(theirs) & trusted)
+        if len(shared) < 2 or reg.sim3 is None:
+            continue
+        T_scan = reg.sim3.apply_pose(np.array([theirs[n] for n in shared]))
+        spread = float(np.max(np.linalg.norm(T_scan[:, :3, 3] - T_scan[:1, :3, 3], axis=1)))
+        refusal = None
+        if spread < conf.reg_join_min_baseline:
+            refusal = f"their centres lie {spread:.2f} m apart (reg_join_min_baseline)"
+        else:
+            try:
+                sim3, centre, angle = estimate_sim3_from_poses(
+                    np.array([own[n] for n in shared]), T_scan
+                )
+            except ValueError as e:  # coincident in this model, though apart in the scan
+                refusal = str(e)
+            else:
+                if np.max(centre) > conf.reg_max_error or np.max(angle) > conf.reg_join_max_angle:
+                    refusal = (
+                        f"they disagree by up to {np.max(centre):.2f} m and "
+                        f"{np.max(angle):.1f} degrees (reg_max_error, reg_join_max_angle)"
+                    )
+        if refusal is not None:
+            why = f"{failed.failure}; not joined to model {reg.model_id} by {len(shared)} "
+            return dataclasses.replace(failed, failure=f"{why}shared renderings: {refusal}")
+        residual = float(np.sqrt(np.mean(centre**2)))
+        inliers = np.ones(len(shared), dtype=bool)
+        return Registration(failed.model_id, sim3, residual, shared, centre, inliers,
+                            joined_to=reg.model_id)  # fmt: skip
+    return failed
+
+
 def apply_registration(poses: ClipPoses, registrations: Sequence[Registration]) -> ClipPoses:
     """Map the models that registered to the scan frame and unpose the frames of those that
     did not (when at least one did); the clip's ``sim3`` is that of the model with the most
-    posed frames among the registered ones.
+    posed frames among the registered ones. A joined model's frames and points take the id of
+    the model it joined: they share its frame now, as the models that
+    :func:`~egoloc.geometry.sfm.mapping.merge_models` aligns do.
 
     Returns:
         The new poses (``units="metres"``), or ``poses`` unchanged when none registered.
@@ -197,6 +267,7 @@ def apply_registration(poses: ClipPoses, registrations: Sequence[Registration]) 
         return poses
     T = poses.T_world_cam.copy()
     pts = poses.points3d.copy()
+    model_id, point_model = poses.model_id.copy(), poses.point_model_id.copy()
     keep = np.zeros(len(T), dtype=bool)
     for r, sim3 in done:
         rows = poses.model_id == r.model_id
@@ -204,6 +275,8 @@ def apply_registration(poses: ClipPoses, registrations: Sequence[Registration]) 
         keep |= rows
         prow = poses.point_model_id == r.model_id
         pts[prow] = sim3.apply(pts[prow])
+        if r.joined_to is not None:
+            model_id[rows], point_model[prow] = r.joined_to, r.joined_to
     dropped = poses.posed & ~keep
     counts = np.array([np.sum(poses.model_id == r.model_id) for r, _ in done])
     main, main_sim3 = done[int(np.argmax(counts))]
@@ -215,6 +288,8 @@ def apply_registration(poses: ClipPoses, registrations: Sequence[Registration]) 
         poses,
         T_world_cam=T,
         points3d=pts,
+        model_id=model_id,
+        point_model_id=point_model,
         sim3=main_sim3,
         sim3_residual=main.residual,
         units="metres",
@@ -277,6 +352,7 @@ def register(
         by_id = {ids[n]: n for n in names}
         registrations: list[Registration] = []
         localized: set[int] = set()
+        posed_in: list[dict[str, np.ndarray]] = []  # each model's renderings: name -> pose
         for model in np.unique(poses.model_id[poses.model_id >= 0]):
             found: dict[int, Localization] = localize_images(
                 db_path,
@@ -290,6 +366,7 @@ def register(
                 model_ids=[int(model)],
             )
             localized.update(found)
+            posed_in.append({by_id[i]: loc.T_world_cam for i, loc in found.items()})
             registrations.append(
                 estimate_registration(
                     int(model),
@@ -299,11 +376,20 @@ def register(
                     conf,
                 )
             )
+    if conf.reg_join:
+        done = [
+            (r, own) for r, own in zip(registrations, posed_in, strict=True) if r.sim3 is not None
+        ]
+        registrations = [
+            r if r.sim3 is not None else join_registration(r, own, done, conf)
+            for r, own in zip(registrations, posed_in, strict=True)
+        ]
     report["localized"] = len(localized)
     report["models"] = [
         {
             "model_id": r.model_id,
             "registered": r.sim3 is not None,
+            "joined_to": r.joined_to,
             "residual": r.residual,
             "scale": None if r.sim3 is None else r.sim3.scale,
             "renderings": [
@@ -329,8 +415,9 @@ def register(
         )
     out = apply_registration(poses, registrations)
     dropped = poses.posed & ~out.posed
-    if dropped.any() and conf.localize:
-        out = relocalize_dropped(out, poses.frame_numbers[dropped], db_path, conf)
+    joined = any(r.joined_to is not None and r.sim3 is not None for r in registrations)
+    if conf.localize and (dropped.any() or (joined and not out.posed.all())):
+        out = relocalize_in_registered_map(out, poses.frame_numbers[dropped], db_path, conf)
     assert out.sim3 is not None  # a model registered
     log.info(
         "registered: %d renderings localised, residual %.3f m, scale %.4f",
@@ -345,14 +432,15 @@ def register(
     )
 
 
-def relocalize_dropped(
+def relocalize_in_registered_map(
     registered: ClipPoses, dropped: np.ndarray, db_path: Path, conf: SfMConfig
 ) -> ClipPoses:
-    """Localise again, in the registered map, the frames whose model did not register.
+    """Localise again, in the registered map, the frames left without a pose: those whose
+    model did not register, and those a joined model's frames may now reach.
 
     Args:
         registered: the poses after :func:`apply_registration` (scan frame).
-        dropped: ``(D,)`` frame numbers that lost their pose with their model.
+        dropped: ``(D,)`` frame numbers that lost their pose with their model (may be empty).
         db_path: the clip's database (its matches; new ones are added).
         conf: the localisation settings.
 

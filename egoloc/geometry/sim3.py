@@ -4,7 +4,8 @@ A :class:`Sim3` maps points ``x -> s R x + t`` (``s > 0``, ``R`` a rotation); it
 reconstruction (arbitrary scale) is registered to the scan frame (metres), and how a pose
 ``T_world_cam`` (:mod:`egoloc.geometry.pose`) moves with its world (:meth:`Sim3.apply_pose`).
 :func:`estimate_sim3` fits one by least squares (Umeyama's method), :func:`estimate_sim3_ransac`
-robustly from correspondences with outliers.
+robustly from correspondences with outliers, :func:`estimate_sim3_from_poses` from cameras
+posed in both worlds (two suffice: their orientations fix the rotation).
 
 Arrays are float64 with any leading batch dimensions ``...``; wrong shapes raise
 ``ValueError``.
@@ -20,7 +21,7 @@ import numpy as np
 import pycolmap
 from numpy.typing import ArrayLike
 
-from egoloc.geometry.pose import make_pose
+from egoloc.geometry.pose import make_pose, rotation_angle_deg
 from egoloc.utils.checks import as_array, build_from_fields, check_rotation
 
 _RANSAC_CHUNK = 256  # samples scored at once (memory ~ chunk * N * 3 floats)
@@ -326,3 +327,55 @@ def estimate_sim3_ransac(
         mask = new_mask
     residuals = np.linalg.norm(model.apply(src) - dst, axis=-1)
     return model, residuals < threshold, residuals
+
+
+def estimate_sim3_from_poses(
+    T_src: ArrayLike, T_dst: ArrayLike
+) -> tuple[Sim3, np.ndarray, np.ndarray]:
+    """Least-squares similarity that moves cameras posed in one world onto their poses in
+    another: ``sim3.apply_pose(T_src[i]) ~ T_dst[i]``.
+
+    The rotation is the chordal mean of ``R_dst_i R_src_i^T``; the scale and translation then
+    fit the camera centres by least squares under it, so two cameras with distinct centres
+    determine it (three centres are needed without orientations).
+
+    Args:
+        T_src: ``T_world_cam`` in the source world, shape ``(N, 4, 4)``, N >= 2.
+        T_dst: the same cameras in the destination world, shape ``(N, 4, 4)``.
+
+    Returns:
+        ``(sim3, centre residuals (N,), rotation residuals (N,))``: the distance of each
+        moved centre to its destination (destination units) and the angle between each
+        moved orientation and its destination (degrees).
+
+    Raises:
+        ValueError: on bad shapes, fewer than 2 cameras, non-finite poses, or coincident
+            centres (the scale is not determined).
+    """
+    T_src = as_array(T_src, (4, 4), "T_src")
+    T_dst = as_array(T_dst, (4, 4), "T_dst")
+    if T_src.ndim != 3 or T_src.shape != T_dst.shape:
+        raise ValueError(
+            f"T_src, T_dst: expected equal shapes (N, 4, 4), got {T_src.shape}, {T_dst.shape}"
+        )
+    if len(T_src) < 2:
+        raise ValueError(f"T_src, T_dst: expected at least 2 cameras, got {len(T_src)}")
+    if not (np.all(np.isfinite(T_src)) and np.all(np.isfinite(T_dst))):
+        raise ValueError("T_src, T_dst: expected finite poses")
+    U, _, Vt = np.linalg.svd(np.einsum("nij,nkj->ik", T_dst[:, :3, :3], T_src[:, :3, :3]))
+    R = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
+    c_src, c_dst = T_src[:, :3, 3], T_dst[:, :3, 3]
+    d_src = (c_src - c_src.mean(axis=0)) @ R.T
+    d_dst = c_dst - c_dst.mean(axis=0)
+    spread = float(np.sum(d_src * d_src))
+    if spread <= 1e-18 * max(float(np.sum(c_src * c_src)), 1e-300):
+        raise ValueError(
+            "estimate_sim3_from_poses: coincident centres; the scale is not determined"
+        )
+    scale = float(np.sum(d_src * d_dst)) / spread
+    if scale <= 0:
+        raise ValueError("estimate_sim3_from_poses: the centres fit only a negative scale")
+    sim3 = Sim3(scale, R, c_dst.mean(axis=0) - scale * R @ c_src.mean(axis=0))
+    moved = sim3.apply_pose(T_src)
+    centre = np.linalg.norm(moved[:, :3, 3] - c_dst, axis=1)
+    return sim3, centre, rotation_angle_deg(moved[:, :3, :3], T_dst[:, :3, :3])

@@ -17,7 +17,12 @@ from egoloc.geometry.pose import (
     rotation_angle_deg,
     transform_points,
 )
-from egoloc.geometry.sim3 import Sim3, estimate_sim3, estimate_sim3_ransac
+from egoloc.geometry.sim3 import (
+    Sim3,
+    estimate_sim3,
+    estimate_sim3_from_poses,
+    estimate_sim3_ransac,
+)
 
 
 def random_rotations(n: int, rng: np.random.Generator) -> np.ndarray:
@@ -132,3 +137,48 @@ def test_sim3_from_colmap_maps_points_as_pycolmap_does() -> None:
     colmap = pycolmap.Sim3d(sim.scale, pycolmap.Rotation3d(sim.R), sim.t.copy())
     x = np.array([0.3, -1.2, 2.0])
     np.testing.assert_allclose(Sim3.from_colmap(colmap).apply(x), colmap * x, atol=1e-12)
+
+
+def test_sim3_from_two_posed_cameras_round_trip() -> None:
+    rng = np.random.default_rng(12)
+    truth = random_sim3(rng)
+    T_src = make_pose(random_rotations(2, rng), rng.normal(size=(2, 3)))
+    T_dst = truth.apply_pose(T_src)
+    sim3, centre, angle = estimate_sim3_from_poses(T_src, T_dst)
+    assert sim3.scale == pytest.approx(truth.scale, rel=1e-9)
+    np.testing.assert_allclose(sim3.R, truth.R, atol=1e-9)
+    np.testing.assert_allclose(sim3.t, truth.t, atol=1e-9)
+    np.testing.assert_allclose(centre, 0.0, atol=1e-9)
+    np.testing.assert_allclose(angle, 0.0, atol=1e-5)
+    # and back: the inverse moves the destination cameras onto the source ones
+    back, _, _ = estimate_sim3_from_poses(T_dst, T_src)
+    np.testing.assert_allclose(back.matrix, truth.inverse().matrix, atol=1e-9)
+
+
+def test_sim3_from_poses_hand_case_and_residuals() -> None:
+    # Two cameras 1 m apart on x, looking along z; in the destination the world is turned
+    # 90 degrees about z, doubled and lifted 1 m: the centres go to (0, 0, 1) and (0, 2, 1).
+    Rz = rotation_about_axis([0, 0, 1], 90.0)
+    T_src = make_pose(np.stack([np.eye(3)] * 2), np.array([[0.0, 0, 0], [1.0, 0, 0]]))
+    T_dst = make_pose(np.stack([Rz] * 2), np.array([[0.0, 0, 1], [0.0, 2, 1]]))
+    sim3, centre, angle = estimate_sim3_from_poses(T_src, T_dst)
+    assert sim3.scale == pytest.approx(2.0)
+    np.testing.assert_allclose(sim3.R, Rz, atol=1e-12)
+    np.testing.assert_allclose(sim3.t, [0.0, 0.0, 1.0], atol=1e-12)
+    # one destination camera turned 10 degrees more: both rotation residuals are 5 degrees
+    T_dst[1, :3, :3] = rotation_about_axis([0, 0, 1], 100.0)
+    _, centre, angle = estimate_sim3_from_poses(T_src, T_dst)
+    np.testing.assert_allclose(angle, [5.0, 5.0], atol=1e-9)
+    # the baseline is now turned 5 degrees off the destination's: each centre, 1 m from the
+    # middle after the scale (2 cos 5), lies sin 5 off its destination
+    np.testing.assert_allclose(centre, [np.sin(np.radians(5.0))] * 2, atol=1e-12)
+
+
+def test_sim3_from_poses_refuses_what_does_not_determine_it() -> None:
+    T = make_pose(np.stack([np.eye(3)] * 2), np.zeros((2, 3)))
+    with pytest.raises(ValueError, match="coincident"):
+        estimate_sim3_from_poses(T, T)
+    with pytest.raises(ValueError, match="at least 2"):
+        estimate_sim3_from_poses(T[:1], T[:1])
+    with pytest.raises(ValueError, match="equal shapes"):
+        estimate_sim3_from_poses(T, np.concatenate([T, T]))

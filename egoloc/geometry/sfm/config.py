@@ -123,6 +123,11 @@ class SfMConfig:
     # registration to the scan frame (egoloc.geometry.registration)
     reg_min_renderings: int = 3
     reg_max_error: float = 0.3  # metres: Sim3 inlier distance of a rendering's centre
+    # a model with too few renderings for its own Sim3 joins the registered map through those
+    # localised in both (their whole poses); off with reg_join False
+    reg_join: bool = True
+    reg_join_max_angle: float = 2.0  # degrees: disagreement of a shared rendering's orientation
+    reg_join_min_baseline: float = 0.5  # metres: the shared renderings' spread (fixes the scale)
     # run
     num_threads: int = 2
     seed: int = 0
