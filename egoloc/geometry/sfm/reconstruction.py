@@ -219,14 +219,14 @@ def reconstruct(
             matched = {fn for fn in left_out if fn is not None}
             poses, report["localization"] = localize_unregistered(poses, db_path, conf, matched)
             timings["localization"] = time.perf_counter() - t
-            unposed = {int(fn) for fn in poses.frame_numbers[~poses.posed]}
+            unposed = set(poses.frame_numbers[~poses.posed].tolist()) if conf.extend else set()
             names = [n for n in ordered if frame_number(n) in unposed]
             # the mapper can add only frames with keypoints enough for a pose
-            counts = keypoint_counts(db_path, names)
+            counts = keypoint_counts(db_path, names) if names else []
             grow = [
                 n for n, c in zip(names, counts, strict=True) if c >= conf.extend_min_num_inliers
             ]
-            if conf.extend and grow:
+            if grow:
                 t = time.perf_counter()
                 ext_key = conf.fingerprint(key, mapping_key)
                 if not steps.done("extension", ext_key):
