@@ -415,7 +415,7 @@ def register(
         )
     out = apply_registration(poses, registrations)
     dropped = poses.posed & ~out.posed
-    joined = any(r.joined_to is not None and r.sim3 is not None for r in registrations)
+    joined = any(r.joined_to is not None for r in registrations)
     if conf.localize and (dropped.any() or (joined and not out.posed.all())):
         out = relocalize_in_registered_map(out, poses.frame_numbers[dropped], db_path, conf)
     assert out.sim3 is not None  # a model registered
