@@ -163,6 +163,7 @@ def merge_models(
     models: Sequence[pycolmap.Reconstruction],
     frame_ids: dict[int, int],
     camera: Camera | None,
+    frame_numbers: np.ndarray,
 ) -> tuple[ClipPoses, list[dict[str, Any]]]:
     """Frames and points of every model, those aligned to a larger model expressed in its
     frame.
@@ -176,6 +177,8 @@ def merge_models(
         models: reconstructions, largest first.
         frame_ids: database image id of every clip frame.
         camera: the clip's intrinsics (``None``: taken from the largest model, refined).
+        frame_numbers: every frame of the clip, shape ``(F,)`` (those without features in
+            the database too: they get no pose).
 
     Returns:
         ``(poses, report)``: the mapper's poses (sources ``"mapper"`` or ``"none"``) and one
@@ -236,4 +239,4 @@ def merge_models(
         )
     pts = np.concatenate(points) if points else np.zeros((0, 3))
     pm = np.concatenate(point_model) if point_model else np.zeros(0, dtype=np.int64)
-    return assemble_poses(np.array(sorted(frame_ids)), posed, pts, pm, camera), report
+    return assemble_poses(frame_numbers, posed, pts, pm, camera), report

@@ -72,7 +72,7 @@ from egoloc.geometry.sfm.matching import (
     match_pairs,
     match_sequential,
 )
-from egoloc.geometry.sfm.record import ClipPoses, assemble_poses, posed_frames
+from egoloc.geometry.sfm.record import ClipPoses
 from egoloc.geometry.sfm.steps import StepLog
 from egoloc.utils.io import settings_hash
 
@@ -191,7 +191,7 @@ def reconstruct(
     with writing_database(db_path):
         ids = frame_image_ids(db_path)
         t = time.perf_counter()
-        poses, model_report = merge_models(models, ids, camera)
+        poses, model_report = merge_models(models, ids, camera, frame_numbers)
         timings["merging"] = time.perf_counter() - t
         missing = sorted(set(frame_numbers.tolist()) - set(ids))
         if missing:
@@ -200,9 +200,6 @@ def reconstruct(
                 len(missing),
                 missing[:5],
             )
-        poses = assemble_poses(
-            frame_numbers, posed_frames(poses), poses.points3d, poses.point_model_id, poses.camera
-        )
         n_mapper = int(np.sum(poses.source == "mapper"))
         log.info(
             "mapper: %d of %d frames posed in %d models", n_mapper, len(frame_numbers), len(models)
@@ -238,9 +235,9 @@ def reconstruct(
                 merge_report: list[dict[str, Any]] = []
                 if extended:  # the grown model first, the mapper's after it for what it lost
                     t = time.perf_counter()
-                    merged, merge_report = merge_models([*extended, *models], ids, camera)
-                    poses = assemble_poses(frame_numbers, posed_frames(merged), merged.points3d,
-                                           merged.point_model_id, merged.camera)  # fmt: skip
+                    poses, merge_report = merge_models(
+                        [*extended, *models], ids, camera, frame_numbers
+                    )
                     poses, report["localization"] = localize_unregistered(
                         poses, db_path, conf, matched
                     )
