@@ -126,6 +126,8 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         p.error(f"--frames: expected comma-separated integers, got {args.frames!r}")
     if not args.lengths or min(args.lengths) < 30:
         p.error("--frames: expected lengths of at least 30 frames")
+    if args.peer_budget_s is not None and not args.peer_budget_s > 0:
+        p.error(f"--peer-budget-s: expected a positive number of seconds, got {args.peer_budget_s}")
     return args
 
 

@@ -144,3 +144,11 @@ def test_the_measuring_process_gets_every_setting_its_record_depends_on(tmp_path
     assert child.peer_budget_s == 60.0
     unbudgeted = bench.parse_args(bench.child_args(bench.parse_args(argv[:4]), "ours", 300, out))
     assert unbudgeted.peer_budget_s is None
+
+
+def test_a_budget_that_is_not_positive_is_refused(capsys):
+    with pytest.raises(SystemExit):
+        bench.parse_args(["--seed", "1", "--json", "x.json", "--peer-budget-s", "0"])
+    assert (
+        "--peer-budget-s: expected a positive number of seconds, got 0.0" in capsys.readouterr().err
+    )
