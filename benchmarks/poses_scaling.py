@@ -15,6 +15,8 @@ a process of its own, so its peak memory is its own. Per length:
 - ``posed_fraction``; ``median_center_error_rel``, ``p90_center_error_rel``: camera-centre
   error over the room's largest dimension; ``median_rotation_error_deg`` (posed frames of a
   registered clip, against the world's true poses);
+- ``aligned``: the same three errors after the least-squares similarity that best fits the
+  posed frames' centres to the true ones, the treatment the peer's poses get (below);
 
 and ``time_exponent``: the slope of log ``total_s`` against log frames between the shortest
 and the longest length.
@@ -28,7 +30,10 @@ errors are measured after the least-squares similarity that best fits its camera
 the true ones (a fit that favours it; this project's errors come from its own registration).
 The benchmark installs nothing: without a ``colmap`` program (Debian: ``apt-get install
 colmap``) ``--peer`` stops at once and says so. ``speedup_vs_peer`` is the peer's
-``total_s`` over this project's at the longest length both ran to the end.
+``total_s`` over this project's at the longest length both ran to the end; ``vs_peer`` sets
+the two side by side there: ``posed_fraction`` and the three errors (this project's
+``aligned`` ones, so both get the same fit), each as ``{"ours", "peer"}``, with
+``posed_no_less`` and ``error_no_worse`` (the median centre error).
 
 ``--peer-budget-s S`` stops the peer at a length once it has run ``S`` seconds there: that
 length's record says where (``"stopped": {"step", "after_s"}``, no ``total_s``, no pose
@@ -86,6 +91,8 @@ log = logging.getLogger("egoloc.benchmarks.poses_scaling")
 LENGTHS = (300, 600, 1200, 2400)
 STEPS = ("features", "matching", "mapping", "merging", "localization", "extension", "registration")
 ERROR_KEYS = ("median_center_error_rel", "p90_center_error_rel", "median_rotation_error_deg")
+# what a record of each mode must have to be reused (records from before a key was added are not)
+RECORD_KEYS = {"ours": ("peak_rss_mb", "aligned"), "peer": ("peak_rss_mb",)}
 
 
 def world_of(frames: int) -> WorldSettings:
@@ -185,12 +192,17 @@ def run_ours(args: argparse.Namespace, frames: int) -> dict[str, Any]:
     if work.exists():  # the stage's caches of an earlier run would be timed, not the stage
         shutil.rmtree(work)
     poses = pose_clip(clip_frames(manifest.frames, clip_uid), renderings, work, conf, camera)
-    rows = np.flatnonzero(poses.posed) if poses.registered else np.zeros(0, dtype=int)
+    posed = np.flatnonzero(poses.posed)
+    rows = posed if poses.registered else np.zeros(0, dtype=int)
+    room = float(np.max(truth.room_size))
     errors = errors_against_truth(
-        poses.T_world_cam[rows],
-        truth.T_world_cam[poses.frame_numbers[rows]],
-        float(np.max(truth.room_size)),
-        align=False,
+        poses.T_world_cam[rows], truth.T_world_cam[poses.frame_numbers[rows]], room, align=False
+    )
+    aligned = errors_against_truth(
+        poses.T_world_cam[posed],
+        truth.T_world_cam[poses.frame_numbers[posed]],
+        room,
+        align=len(posed) >= 3,
     )
     timings = poses.timings
     return {
@@ -199,6 +211,7 @@ def run_ours(args: argparse.Namespace, frames: int) -> dict[str, Any]:
         "s_per_step": {step: float(timings[step]) for step in STEPS if step in timings},
         "posed_fraction": float(np.mean(poses.posed)),
         **errors,
+        "aligned": aligned,
         "registered": poses.registered,
         "failure": poses.failure,
         "localization": poses.report.get("localization") if poses.report else None,
@@ -370,14 +383,27 @@ def measured_with(args: argparse.Namespace, mode: str, frames: int) -> dict[str,
 def earlier_record(path: Path, setup: dict[str, Any], fresh: bool) -> dict[str, Any] | None:
     """The record at ``path`` when it was measured with ``setup`` (and ``fresh`` is off),
     marked ``"reused"``; ``None`` when there is none, it is unreadable, or its settings
-    differ."""
+    differ. The peer's budget differing does not count where neither budget stopped it: a
+    run that finished within both is the same measurement."""
     if fresh or not path.is_file():
         return None
     try:
         earlier: dict[str, Any] = read_json(path)
     except (OSError, ValueError, EgolocError):  # unreadable or cut short: measure again
         return None
-    if earlier.get("measured_with") != setup or "peak_rss_mb" not in earlier:
+    before = earlier.get("measured_with")
+    if not isinstance(before, dict):
+        return None
+    budget, new_budget = before.get("budget_s"), setup.get("budget_s")
+    if {**before, "budget_s": None} != {**setup, "budget_s": None}:
+        return None
+    if budget != new_budget:
+        total = earlier.get("total_s")
+        if earlier.get("stopped") is not None or not isinstance(total, (int, float)):
+            return None
+        if new_budget is not None and total > new_budget:
+            return None
+    if any(k not in earlier for k in RECORD_KEYS[setup["mode"]]):
         return None
     return {**earlier, "reused": True}
 
@@ -424,18 +450,40 @@ def time_exponent(records: Sequence[dict[str, Any]]) -> float | None:
     return math.log(b["total_s"] / a["total_s"]) / math.log(b["frames"] / a["frames"])
 
 
-def speedups(ours: Sequence[dict[str, Any]], peer: Sequence[dict[str, Any]]) -> dict[str, Any]:
+def compare_with_peer(
+    ours: Sequence[dict[str, Any]], peer: Sequence[dict[str, Any]]
+) -> dict[str, Any]:
     """``speedup_vs_peer``: the peer's ``total_s`` over ours at the longest length the peer
-    finished; ``speedup_vs_peer_at_least``: ``{"frames", "value"}``, the peer's seconds until
-    its budget stopped it over our ``total_s``, at the longest length it was stopped at.
-    Either is ``None`` where there is no such length that both ran."""
-    ours_total = {r["frames"]: r["total_s"] for r in ours}
+    finished, and ``vs_peer``: the posed fractions and errors there (ours ``aligned``, as the
+    peer's are), ``posed_no_less`` and ``error_no_worse`` (median centre error);
+    ``speedup_vs_peer_at_least``: ``{"frames", "value"}``, the peer's seconds until its budget
+    stopped it over our ``total_s``, at the longest length it was stopped at. Each is ``None``
+    where there is no such length that both ran."""
+    by_frames = {r["frames"]: r for r in ours}
+    ours_total = {n: r["total_s"] for n, r in by_frames.items()}
     both = [r for r in peer if r["frames"] in ours_total]
     done = [r for r in both if r.get("stopped") is None]
     cut = [r for r in both if r.get("stopped") is not None]
-    out: dict[str, Any] = {"speedup_vs_peer": None, "speedup_vs_peer_at_least": None}
+    out: dict[str, Any] = {
+        "speedup_vs_peer": None,
+        "speedup_vs_peer_at_least": None,
+        "vs_peer": None,
+    }
     if done:
-        out["speedup_vs_peer"] = done[-1]["total_s"] / ours_total[done[-1]["frames"]]
+        theirs = done[-1]
+        mine = by_frames[theirs["frames"]]
+        out["speedup_vs_peer"] = theirs["total_s"] / mine["total_s"]
+        side = {k: {"ours": mine["aligned"][k], "peer": theirs[k]} for k in ERROR_KEYS}
+        side["posed_fraction"] = {"ours": mine["posed_fraction"], "peer": theirs["posed_fraction"]}
+        err = side["median_center_error_rel"]
+        out["vs_peer"] = {
+            "frames": theirs["frames"],
+            **side,
+            "posed_no_less": mine["posed_fraction"] >= theirs["posed_fraction"],
+            "error_no_worse": None
+            if err["ours"] is None or err["peer"] is None
+            else err["ours"] <= err["peer"],
+        }
     if cut:
         n = cut[-1]["frames"]
         out["speedup_vs_peer_at_least"] = {
@@ -502,7 +550,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             "lengths": peer,
             "time_exponent": time_exponent([r for r in peer if r.get("stopped") is None]),
         }
-        result |= speedups(ours, peer)
+        result |= compare_with_peer(ours, peer)
         print(table("peer (EgoLoc's COLMAP commands)", peer))
         for r in peer:
             if r.get("stopped"):
@@ -510,6 +558,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 print(f"peer at {r['frames']} frames: stopped by the budget in {where}")
         print(f"speedup_vs_peer: {result['speedup_vs_peer']}")
         print(f"speedup_vs_peer_at_least: {result['speedup_vs_peer_at_least']}")
+        print(f"vs_peer: {json.dumps(result['vs_peer'])}")
     print(f"time_exponent: {result['time_exponent']}")
     write_json(args.json, result)
     print(json.dumps({"json": str(args.json)}))

@@ -89,6 +89,9 @@ def test_a_length_measured_with_the_same_settings_is_reused_and_only_then(tmp_pa
     assert bench.earlier_record(path, setup, fresh=False) is None  # nothing measured yet
     bench.write_json(path, {"frames": 1200, "total_s": 410.0, "peak_rss_mb": 525.6,
                             "measured_with": setup})  # fmt: skip
+    assert bench.earlier_record(path, setup, fresh=False) is None  # from before "aligned"
+    bench.write_json(path, {"frames": 1200, "total_s": 410.0, "peak_rss_mb": 525.6,
+                            "aligned": {}, "measured_with": setup})  # fmt: skip
     again = bench.earlier_record(path, setup, fresh=False)
     assert again is not None and again["reused"] and again["total_s"] == 410.0
     assert bench.earlier_record(path, setup, fresh=True) is None
@@ -100,7 +103,21 @@ def test_a_length_measured_with_the_same_settings_is_reused_and_only_then(tmp_pa
     assert "sfm" not in peer and bench.earlier_record(path, peer, fresh=False) is None
     budgeted = bench.measured_with(argparse.Namespace(**{**vars(args), "peer_budget_s": 60.0}),
                                    "peer", 1200)  # fmt: skip
-    assert budgeted != peer  # a record stopped by a budget is not the full measurement
+    assert budgeted != peer
+    peer_path = tmp_path / "peer-1200.json"
+    bench.write_json(peer_path, {"frames": 1200, "total_s": 50.0, "stopped": None,
+                                 "peak_rss_mb": 90.0, "measured_with": peer})  # fmt: skip
+    # it finished within the new budget: the same measurement
+    assert bench.earlier_record(peer_path, budgeted, fresh=False) is not None
+    bench.write_json(peer_path, {"frames": 1200, "total_s": 70.0, "stopped": None,
+                                 "peak_rss_mb": 90.0, "measured_with": peer})  # fmt: skip
+    assert bench.earlier_record(peer_path, budgeted, fresh=False) is None  # 60 s would stop it
+    bench.write_json(peer_path, {"frames": 1200, "total_s": None, "peak_rss_mb": 90.0,
+                                 "stopped": {"step": "mapping", "after_s": 60.0},
+                                 "measured_with": budgeted})  # fmt: skip
+    assert bench.earlier_record(peer_path, budgeted, fresh=False) is not None
+    # a record stopped by a budget is not the full measurement
+    assert bench.earlier_record(peer_path, peer, fresh=False) is None
     path.write_text('{"frames": 1200, "total')  # cut short
     assert bench.earlier_record(path, setup, fresh=False) is None
 
@@ -120,18 +137,43 @@ def test_the_budget_stops_the_step_it_runs_out_in():
         bench.run_steps([("matching", failing)], budget_s=None)
 
 
-def test_speedups_full_and_lower_bound():
-    ours = [{"frames": 300, "total_s": 500.0}, {"frames": 1200, "total_s": 400.0},
-            {"frames": 2400, "total_s": 450.0}]  # fmt: skip
+def _errors(median, p90, rot):
+    return dict(zip(bench.ERROR_KEYS, (median, p90, rot), strict=True))
+
+
+def test_the_peer_comparison_full_and_lower_bound():
+    ours = [
+        {"frames": 300, "total_s": 500.0, "posed_fraction": 1.0, **_errors(3e-4, 5e-4, 0.05),
+         "aligned": _errors(2e-4, 4e-4, 0.04)},
+        {"frames": 1200, "total_s": 400.0, "posed_fraction": 0.99, **_errors(3e-4, 5e-4, 0.05),
+         "aligned": _errors(2e-4, 4e-4, 0.04)},
+        {"frames": 2400, "total_s": 450.0, "posed_fraction": 1.0, **_errors(3e-4, 5e-4, 0.05),
+         "aligned": _errors(2e-4, 4e-4, 0.04)},
+    ]  # fmt: skip
     peer = [
-        {"frames": 300, "total_s": 1250.0, "stopped": None},
-        {"frames": 1200, "total_s": None, "stopped": {"step": "mapping", "after_s": 2400.0}},
-    ]
-    out = bench.speedups(ours, peer)
+        {"frames": 300, "total_s": 1250.0, "stopped": None, "posed_fraction": 0.98,
+         **_errors(2.5e-4, 3e-4, 0.03)},
+        {"frames": 1200, "total_s": None, "stopped": {"step": "mapping", "after_s": 2400.0},
+         "posed_fraction": None, **_errors(None, None, None)},
+    ]  # fmt: skip
+    out = bench.compare_with_peer(ours, peer)
     assert out["speedup_vs_peer"] == pytest.approx(2.5)  # at 300, the longest it finished
     assert out["speedup_vs_peer_at_least"] == {"frames": 1200, "value": pytest.approx(6.0)}
-    assert bench.speedups(ours, peer[:1])["speedup_vs_peer_at_least"] is None
-    assert bench.speedups(ours, [])["speedup_vs_peer"] is None
+    side = out["vs_peer"]
+    assert side["frames"] == 300 and side["posed_fraction"] == {"ours": 1.0, "peer": 0.98}
+    # our errors after the same fit as the peer's, not those through our registration
+    assert side["median_center_error_rel"] == {"ours": 2e-4, "peer": 2.5e-4}
+    assert side["p90_center_error_rel"] == {"ours": 4e-4, "peer": 3e-4}
+    assert side["posed_no_less"] and side["error_no_worse"]
+    ours[0]["posed_fraction"] = 0.97
+    peer[0]["median_center_error_rel"] = 1.5e-4
+    side = bench.compare_with_peer(ours, peer)["vs_peer"]
+    assert not side["posed_no_less"] and not side["error_no_worse"]
+    peer[0]["median_center_error_rel"] = None  # the peer posed too few frames for a fit
+    assert bench.compare_with_peer(ours, peer)["vs_peer"]["error_no_worse"] is None
+    assert bench.compare_with_peer(ours, peer[:1])["speedup_vs_peer_at_least"] is None
+    nothing = bench.compare_with_peer(ours, [])
+    assert nothing["speedup_vs_peer"] is None and nothing["vs_peer"] is None
 
 
 def test_the_measuring_process_gets_every_setting_its_record_depends_on(tmp_path):
