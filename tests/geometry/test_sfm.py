@@ -287,8 +287,11 @@ def test_step_log_resumes_and_restarts(tmp_path) -> None:
     (folder / "database.db").write_text("x")
     steps.mark("features", 2.5)
     steps.mark("matching", 1.0, key="m1")
+    steps.mark("extension", 3.0, key="e1", unposed_before=7)
     again = StepLog(folder, "k1")
     assert again.done("features") and again.seconds("features") == 2.5
+    assert again.info("extension") == {"unposed_before": 7} and again.info("features") == {}
+    assert again.info("mapping") == {}  # not done
     assert again.done("matching", "m1") and not again.done("matching", "m2")
     assert not again.done("mapping") and again.seconds("mapping") == 0.0
     again.forget("matching")

@@ -22,6 +22,7 @@ from egoloc.geometry import clip_poses
 from egoloc.geometry.clip_poses import pose_clip
 from egoloc.geometry.pose import rotation_angle_deg
 from egoloc.geometry.registration import ReferenceRenderings
+from egoloc.geometry.sfm import reconstruction
 from egoloc.geometry.sfm.config import SfMConfig
 from egoloc.geometry.sfm.database import database_intact, database_readable
 from egoloc.geometry.sfm.reconstruction import reconstruct
@@ -229,10 +230,13 @@ def test_a_corrupt_database_is_rebuilt_on_rerun(clip, tmp_path, caplog) -> None:
     assert fourth.timings["mapping"] == third.timings["mapping"]
 
 
-def test_frames_localisation_refuses_are_posed_by_the_mapper_extended(clip, tmp_path) -> None:
+def test_frames_localisation_refuses_are_posed_by_the_mapper_extended(
+    clip, tmp_path, monkeypatch
+) -> None:
     """Localisation refuses every frame the mapper left out (a bar it cannot reach): the
     mapper, continued from its model over them, poses them as well as its own; the grown
-    model is cached, and with the extension off they stay unposed."""
+    model is cached (a rerun takes it at once, localising once), and with the extension off
+    they stay unposed."""
     frames, _, camera, truth = clip
     conf = SfMConfig(max_num_features=2048, map_every=2, loc_min_inliers=100_000)
     poses = reconstruct(frames, tmp_path, conf, camera)
@@ -243,8 +247,18 @@ def test_frames_localisation_refuses_are_posed_by_the_mapper_extended(clip, tmp_
     sim3 = _align(poses.T_world_cam, G)
     centre = np.linalg.norm(sim3.apply_pose(poses.T_world_cam)[:, :3, 3] - G[:, :3, 3], axis=1)
     assert np.median(centre) / truth.room_size.max() < 0.005
+    calls = []
+    localize = reconstruction.localize_unregistered
+
+    def counted(*args, **kwargs):
+        calls.append(int(args[0].posed.sum()))
+        return localize(*args, **kwargs)
+
+    monkeypatch.setattr(reconstruction, "localize_unregistered", counted)
     again = reconstruct(frames, tmp_path, conf, camera)  # the grown model read back
     assert again.timings["extension"] == poses.timings["extension"]
+    assert again.report["extension"] == ext
+    assert calls == [poses.posed.size]  # once, after the merge with the grown model
     np.testing.assert_allclose(again.T_world_cam, poses.T_world_cam)
     off = reconstruct(frames, tmp_path, dataclasses.replace(conf, extend=False), camera)
     assert "extension" not in off.report and off.posed.sum() == 20

@@ -26,7 +26,8 @@ It chains small steps, each a helper of its own:
 7. :func:`~egoloc.geometry.sfm.mapping.extend_model` (``extend``): when frames are still
    unposed, the incremental mapper goes on from the largest model over them (with the
    matches localisation added, and looser registration thresholds), the models are merged
-   again with the grown one first, and the frames still left are localised again.
+   again with the grown one first, and the frames still left are localised again. A resumed
+   run whose extension was done takes its grown model at once, as the run it resumes did.
 
 Resuming: ``work_dir/state.json`` (:class:`~egoloc.geometry.sfm.steps.StepLog`) records each
 step done with the hash of the settings it used. Other frames, intrinsics or feature settings
@@ -214,24 +215,33 @@ def reconstruct(
             # the frames left out of the map were matched with their nearest map frames already
             left_out = (frame_number(n) for n in set(ordered) - set(map_names))
             matched = {fn for fn in left_out if fn is not None}
-            poses, report["localization"] = localize_unregistered(poses, db_path, conf, matched)
-            timings["localization"] = time.perf_counter() - t
-            unposed = set(poses.frame_numbers[~poses.posed].tolist()) if conf.extend else set()
-            names = [n for n in ordered if frame_number(n) in unposed]
-            # the mapper can add only frames with keypoints enough for a pose
-            counts = keypoint_counts(db_path, names) if names else []
-            grow = [
-                n for n, c in zip(names, counts, strict=True) if c >= conf.extend_min_num_inliers
-            ]
-            if grow:
-                t = time.perf_counter()
-                ext_key = conf.fingerprint(key, mapping_key)
-                if not steps.done("extension", ext_key):
-                    extend_model(db_path, image_dir, sorted({*map_names, *grow}), models_dir / "0",
-                                 work_dir / "extended", conf, camera is None)  # fmt: skip
-                    steps.mark("extension", time.perf_counter() - t, ext_key)
+            ext_key = conf.fingerprint(key, mapping_key)
+            extended_before = conf.extend and steps.done("extension", ext_key)
+            # a resumed run takes the grown model of the run it resumes as that run did,
+            # whatever a first localisation would pose this time
+            extended = load_models(work_dir / "extended") if extended_before else []
+            if not extended:
+                poses, report["localization"] = localize_unregistered(poses, db_path, conf, matched)
+                timings["localization"] = time.perf_counter() - t
+            if conf.extend and not extended_before:
+                unposed = set(poses.frame_numbers[~poses.posed].tolist())
+                names = [n for n in ordered if frame_number(n) in unposed]
+                # the mapper can add only frames with keypoints enough for a pose
+                counts = keypoint_counts(db_path, names) if names else []
+                grow = [
+                    n
+                    for n, c in zip(names, counts, strict=True)
+                    if c >= conf.extend_min_num_inliers
+                ]
+                if grow:
+                    t = time.perf_counter()
+                    extended = extend_model(db_path, image_dir, sorted({*map_names, *grow}),
+                                            models_dir / "0", work_dir / "extended", conf,
+                                            camera is None)  # fmt: skip
+                    steps.mark("extension", time.perf_counter() - t, ext_key,
+                               unposed_before=len(unposed))  # fmt: skip
+            if conf.extend and steps.done("extension", ext_key):
                 timings["extension"] = steps.seconds("extension")
-                extended = load_models(work_dir / "extended")
                 merge_report: list[dict[str, Any]] = []
                 if extended:  # the grown model first, the mapper's after it for what it lost
                     t = time.perf_counter()
@@ -241,15 +251,18 @@ def reconstruct(
                     poses, report["localization"] = localize_unregistered(
                         poses, db_path, conf, matched
                     )
-                    timings["localization"] += time.perf_counter() - t
+                    timings["localization"] = (
+                        timings.get("localization", 0.0) + time.perf_counter() - t
+                    )
+                before = steps.info("extension").get("unposed_before")
                 left = int(np.sum(~poses.posed))
                 report["extension"] = {
-                    "unposed_before": len(unposed),
+                    "unposed_before": before,
                     "unposed_after": left,
                     "models": merge_report,
                 }
-                log.info("extension: %d of %d frames unposed after localisation posed",
-                         len(unposed) - left, len(unposed))  # fmt: skip
+                log.info("extension: %s frames unposed after localisation, %d after the "
+                         "extension", before, left)  # fmt: skip
     return dataclasses.replace(
         poses, timings=timings, report=report, settings_hash=settings_hash(key, mapping_key)
     )

@@ -57,9 +57,16 @@ class StepLog:
         entry = self.state["done"].get(step)
         return float(entry.get("seconds", 0.0)) if isinstance(entry, dict) else 0.0
 
-    def mark(self, step: str, seconds: float, key: str = "") -> None:
-        """Record ``step`` as done with settings ``key`` (written at once)."""
-        self.state["done"][step] = {"seconds": float(seconds), "key": key}
+    def info(self, step: str) -> dict[str, Any]:
+        """What :meth:`mark` kept of ``step`` besides its time (empty if not done)."""
+        entry = self.state["done"].get(step)
+        info = entry.get("info") if isinstance(entry, dict) else None
+        return dict(info) if isinstance(info, dict) else {}
+
+    def mark(self, step: str, seconds: float, key: str = "", **info: Any) -> None:
+        """Record ``step`` as done with settings ``key`` and JSON-friendly ``info`` (written at
+        once)."""
+        self.state["done"][step] = {"seconds": float(seconds), "key": key, "info": info}
         write_json(self.path, self.state, checksum=True)
 
     def forget(self, *steps: str) -> None:
