@@ -228,6 +228,15 @@ def test_a_corrupt_database_is_rebuilt_on_rerun(clip, tmp_path, caplog) -> None:
     fourth = reconstruct(frames[:25], tmp_path, CONF, camera)
     np.testing.assert_array_equal(fourth.source, third.source)
     assert fourth.timings["mapping"] == third.timings["mapping"]
+    # a model file cut short: the model is redone, with its matching
+    images_bin = tmp_path / "models" / "0" / "images.bin"
+    images_bin.write_bytes(images_bin.read_bytes()[:1000])
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="egoloc.sfm"):
+        fifth = reconstruct(frames[:25], tmp_path, CONF, camera)
+    assert "models/0: expected a COLMAP model as the mapper wrote it" in caplog.text
+    assert "redoing the mapping" in caplog.text and fifth.posed.mean() >= 0.9
+    assert fifth.timings["mapping"] != fourth.timings["mapping"]  # mapped again
 
 
 def test_frames_localisation_refuses_are_posed_by_the_mapper_extended(
@@ -260,5 +269,10 @@ def test_frames_localisation_refuses_are_posed_by_the_mapper_extended(
     assert again.report["extension"] == ext
     assert calls == [poses.posed.size]  # once, after the merge with the grown model
     np.testing.assert_allclose(again.T_world_cam, poses.T_world_cam)
+    monkeypatch.undo()
+    (tmp_path / "extended" / "0" / "points3D.bin").unlink()  # a damaged grown model: grown again
+    redone = reconstruct(frames, tmp_path, conf, camera)
+    assert redone.report["extension"]["unposed_after"] == 0 and redone.posed.all()
+    assert redone.timings["extension"] != poses.timings["extension"]
     off = reconstruct(frames, tmp_path, dataclasses.replace(conf, extend=False), camera)
     assert "extension" not in off.report and off.posed.sum() == 20

@@ -16,6 +16,7 @@ from typing import Any, TypeVar
 import numpy as np
 import pycolmap
 
+from egoloc.errors import InputError
 from egoloc.geometry.camera import Camera
 from egoloc.geometry.pose import pose_from_colmap
 from egoloc.geometry.sfm.config import SfMConfig
@@ -152,11 +153,22 @@ def extend_model(
 
 
 def load_models(out_dir: Path) -> list[pycolmap.Reconstruction]:
-    """The models :func:`run_mapping` or :func:`extend_model` wrote, largest first."""
+    """The models :func:`run_mapping` or :func:`extend_model` wrote, largest first.
+
+    Raises:
+        InputError: naming the model folder that COLMAP cannot read (a file missing, cut
+            short or changed: their writes are atomic, so only from outside).
+    """
     if not out_dir.is_dir():
         return []
-    ks = sorted(int(p.name) for p in out_dir.iterdir() if p.name.isdigit())
-    return [pycolmap.Reconstruction(out_dir / str(k)) for k in ks]
+    models = []
+    for k in sorted(int(p.name) for p in out_dir.iterdir() if p.name.isdigit()):
+        try:
+            models.append(pycolmap.Reconstruction(out_dir / str(k)))
+        except (ValueError, IndexError, RuntimeError) as e:  # what pycolmap raises on bad files
+            raise InputError(out_dir / str(k), None, "a COLMAP model as the mapper wrote it",
+                             f"unreadable: {e}") from e  # fmt: skip
+    return models
 
 
 def merge_models(

@@ -34,7 +34,8 @@ step done with the hash of the settings it used. Other frames, intrinsics or fea
 rebuild the folder; other matching or mapping settings redo matching and mapping; a step not
 recorded (an interrupted run) is redone from its start, and a database that SQLite cannot read
 or that changed at rest (its seal, :func:`~egoloc.geometry.sfm.database.writing_database`) is
-rebuilt. Localisation is recomputed on every call (it takes seconds).
+rebuilt; a model folder that COLMAP cannot read is redone by its step (the mapper's with the
+matching). Localisation is recomputed on every call (it takes seconds).
 """
 
 from __future__ import annotations
@@ -48,6 +49,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pycolmap
 
 from egoloc.errors import InputError
 from egoloc.geometry.camera import Camera
@@ -98,6 +100,22 @@ def _prepare_database(steps: StepLog, db_path: Path, mapping_key: str) -> None:
         steps.forget("matching", "mapping", "extension")
 
 
+def _cached_models(
+    steps: StepLog, step: str, key: str, folder: Path, *after: str
+) -> list[pycolmap.Reconstruction] | None:
+    """The models that ``step``, done with settings ``key``, wrote to ``folder``; ``None``
+    when it is not done, or when they cannot be read: then it and the steps ``after`` it are
+    forgotten, to be redone."""
+    if not steps.done(step, key):
+        return None
+    try:
+        return load_models(folder)
+    except InputError as e:
+        log.warning("%s; redoing the %s", e, step)
+        steps.forget(step, *after)
+        return None
+
+
 def reconstruct(
     frames: Sequence[tuple[int, str | os.PathLike[str]]],
     work_dir: str | os.PathLike[str],
@@ -136,6 +154,8 @@ def reconstruct(
     db_path = work_dir / "database.db"
     models_dir = work_dir / "models"
     names = link_images(items, image_dir)
+    # damaged models are redone with their matching (before the database is prepared for it)
+    models = _cached_models(steps, "mapping", mapping_key, models_dir, "extension")
     _prepare_database(steps, db_path, mapping_key)
     timings: dict[str, float] = {}
 
@@ -180,9 +200,10 @@ def reconstruct(
             db_path, image_dir, map_names, models_dir, conf, refine_intrinsics=camera is None
         )
         steps.mark("mapping", time.perf_counter() - t, mapping_key)
+        models = None
     timings["mapping"] = steps.seconds("mapping")
-
-    models = load_models(models_dir)
+    if models is None:
+        models = load_models(models_dir)
     if not models:
         raise SfMFailure(
             f"the {conf.mapper} mapper reconstructed no model from {len(items)} frames"
@@ -216,10 +237,11 @@ def reconstruct(
             left_out = (frame_number(n) for n in set(ordered) - set(map_names))
             matched = {fn for fn in left_out if fn is not None}
             ext_key = conf.fingerprint(key, mapping_key)
-            extended_before = conf.extend and steps.done("extension", ext_key)
             # a resumed run takes the grown model of the run it resumes as that run did,
             # whatever a first localisation would pose this time
-            extended = load_models(work_dir / "extended") if extended_before else []
+            cached = _cached_models(steps, "extension", ext_key, work_dir / "extended")
+            extended = (cached or []) if conf.extend else []
+            extended_before = conf.extend and cached is not None
             if not extended:
                 poses, report["localization"] = localize_unregistered(poses, db_path, conf, matched)
                 timings["localization"] = time.perf_counter() - t
