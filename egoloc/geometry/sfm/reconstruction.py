@@ -239,13 +239,16 @@ def reconstruct(
             ext_key = conf.fingerprint(key, mapping_key)
             # a resumed run takes the grown model of the run it resumes as that run did,
             # whatever a first localisation would pose this time
-            cached = _cached_models(steps, "extension", ext_key, work_dir / "extended")
-            extended = (cached or []) if conf.extend else []
-            extended_before = conf.extend and cached is not None
+            cached = (
+                _cached_models(steps, "extension", ext_key, work_dir / "extended")
+                if conf.extend
+                else None
+            )
+            extended = cached or []
             if not extended:
                 poses, report["localization"] = localize_unregistered(poses, db_path, conf, matched)
                 timings["localization"] = time.perf_counter() - t
-            if conf.extend and not extended_before:
+            if conf.extend and cached is None:
                 unposed = set(poses.frame_numbers[~poses.posed].tolist())
                 names = [n for n in ordered if frame_number(n) in unposed]
                 # the mapper can add only frames with keypoints enough for a pose
