@@ -24,16 +24,17 @@ and the longest length.
 ``--peer`` also runs the commands EgoLoc poses its clips with (COLMAP 3.8's command line:
 ``feature_extractor`` with the dataset's RADIAL_FISHEYE intrinsics as one camera,
 ``sequential_matcher``, the default ``mapper``) on the same frames with the same threads, up
-to ``--peer-max-frames``. Its loop detection needs a vocabulary tree, a download, so it runs
-without it. The peer's model is in reconstruction units and not registered to the scan: its
-errors are measured after the least-squares similarity that best fits its camera centres to
-the true ones (a fit that favours it; this project's errors come from its own registration).
-The benchmark installs nothing: without a ``colmap`` program (Debian: ``apt-get install
-colmap``) ``--peer`` stops at once and says so. ``speedup_vs_peer`` is the peer's
-``total_s`` over this project's at the longest length both ran to the end; ``vs_peer`` sets
-the two side by side there: ``posed_fraction`` and the three errors (this project's
-``aligned`` ones, so both get the same fit), each as ``{"ours", "peer"}``, with
-``posed_no_less`` and ``error_no_worse`` (the median centre error).
+to ``--peer-max-frames`` (or at the lengths ``--peer-frames`` names). Its loop detection
+needs a vocabulary tree, a download, so it runs without it. The peer's model is in
+reconstruction units and not registered to the scan: its errors are measured after the
+least-squares similarity that best fits its camera centres to the true ones (a fit that
+favours it; this project's errors come from its own registration). The benchmark installs
+nothing: without a ``colmap`` program (Debian: ``apt-get install colmap``) ``--peer`` stops
+at once and says so. ``speedup_vs_peer`` is the peer's ``total_s`` over this project's at
+the longest length both ran to the end; ``vs_peer`` sets the two side by side there:
+``posed_fraction`` and the three errors (this project's ``aligned`` ones, so both get the
+same fit), each as ``{"ours", "peer"}``, with ``posed_no_less`` and ``error_no_worse`` (the
+median centre error).
 
 ``--peer-budget-s S`` stops the peer at a length once it has run ``S`` seconds there: that
 length's record says where (``"stopped": {"step", "after_s"}``, no ``total_s``, no pose
@@ -115,6 +116,11 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument("--threads", type=int, default=2, help="threads of either pose stage")
     p.add_argument("--peer", action="store_true", help="also run EgoLoc's COLMAP 3.8 commands")
     p.add_argument("--peer-max-frames", type=int, default=1200, help="longest clip for the peer")
+    p.add_argument(
+        "--peer-frames",
+        help="comma-separated lengths for the peer, among --frames (default: those up to "
+        "--peer-max-frames)",
+    )
     p.add_argument("--colmap", default="colmap", help="the peer's COLMAP program")
     p.add_argument(
         "--peer-budget-s",
@@ -133,6 +139,16 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         p.error(f"--frames: expected comma-separated integers, got {args.frames!r}")
     if not args.lengths or min(args.lengths) < 30:
         p.error("--frames: expected lengths of at least 30 frames")
+    if args.peer_frames is None:
+        args.peer_lengths = [n for n in args.lengths if n <= args.peer_max_frames]
+    else:
+        try:
+            args.peer_lengths = sorted({int(n) for n in args.peer_frames.split(",") if n.strip()})
+        except ValueError:
+            p.error(f"--peer-frames: expected comma-separated integers, got {args.peer_frames!r}")
+        if not set(args.peer_lengths) <= set(args.lengths):
+            p.error(f"--peer-frames: expected lengths among --frames {args.lengths}, "
+                    f"got {args.peer_lengths}")  # fmt: skip
     if args.peer_budget_s is not None and not args.peer_budget_s > 0:
         p.error(f"--peer-budget-s: expected a positive number of seconds, got {args.peer_budget_s}")
     return args
@@ -541,8 +557,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     }
     print(table("egoloc (default configuration)", ours))
     if args.peer:
-        peer_lengths = [n for n in args.lengths if n <= args.peer_max_frames]
-        peer = [run_child(args, "peer", n) for n in peer_lengths]
+        peer = [run_child(args, "peer", n) for n in args.peer_lengths]
         result["peer"] = {
             "commands": "COLMAP 3.8: feature_extractor, sequential_matcher (no loop "
             "detection), mapper",

@@ -194,3 +194,15 @@ def test_a_budget_that_is_not_positive_is_refused(capsys):
     assert (
         "--peer-budget-s: expected a positive number of seconds, got 0.0" in capsys.readouterr().err
     )
+
+
+def test_the_peer_runs_at_the_lengths_asked_for_among_ours(capsys):
+    base = ["--seed", "1", "--json", "x.json", "--frames", "300,1200,2400", "--peer"]
+    assert bench.parse_args(base).peer_lengths == [300, 1200]  # up to --peer-max-frames
+    assert bench.parse_args([*base, "--peer-frames", "1200"]).peer_lengths == [1200]
+    with pytest.raises(SystemExit):
+        bench.parse_args([*base, "--peer-frames", "600"])
+    assert "--peer-frames: expected lengths among --frames" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        bench.parse_args([*base, "--peer-frames", "12oo"])
+    assert "--peer-frames: expected comma-separated integers" in capsys.readouterr().err
