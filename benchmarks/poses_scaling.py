@@ -36,16 +36,24 @@ the longest length both ran to the end; ``vs_peer`` sets the two side by side th
 same fit), each as ``{"ours", "peer"}``, with ``posed_no_less`` and ``error_no_worse`` (the
 median centre error).
 
-``--peer-budget-s S`` stops the peer at a length once it has run ``S`` seconds there: that
-length's record says where (``"stopped": {"step", "after_s"}``, no ``total_s``, no pose
-figures), and ``speedup_vs_peer_at_least`` gives ``after_s`` over this project's ``total_s``
-at the longest length stopped so: a lower bound, since the peer had not finished.
+``--peer-budget-s S`` stops the peer at a length once it has run ``S`` seconds there in this
+run: that length's record says where (``"stopped": {"step", "after_s"}``, no ``total_s``, no
+pose figures; ``after_s`` is a lower bound on the peer's time there), and
+``speedup_vs_peer_at_least`` gives ``after_s`` over this project's ``total_s`` at the longest
+length stopped so. The peer's mapper writes a snapshot of its model every
+:data:`SNAPSHOT_IMAGES` registered images, and a later run continues a stopped length: the
+steps it finished are kept, and the mapper starts again from its last snapshot (``parts``
+lists each run, what it ran and where it continued from). The mapper's seconds count up to
+that snapshot; the work after it is done again. So a mapper that needs longer than one
+session can be measured over several (each part also reloads the database once, seconds
+against hours). A stopped matcher's half-written database cannot be continued: the length
+starts again. COLMAP writes only the continued model of a continued mapper, so its other
+models, if any, are not counted.
 
 Each length's record is kept in the work folder (``ours-N.json``, ``peer-N.json``) with the
-settings it was measured with; a later run with the same seed, threads and settings reuses it
-instead of measuring again (``"reused": true`` in its record; ``--fresh`` measures every
-length anew). The peer's mapper grows fast with the length (hours at 1200 frames on 2 cores),
-so a long comparison can be run in parts: an interrupted run loses only the length it was on.
+settings it was measured with; a later run with the same seed, threads and settings reuses a
+finished record instead of measuring again (``"reused": true`` in its record; ``--fresh``
+measures every length anew). An interrupted run loses only the part it was in.
 
 Usage::
 
@@ -94,6 +102,7 @@ STEPS = ("features", "matching", "mapping", "merging", "localization", "extensio
 ERROR_KEYS = ("median_center_error_rel", "p90_center_error_rel", "median_rotation_error_deg")
 # what a record of each mode must have to be reused (records from before a key was added are not)
 RECORD_KEYS = {"ours": ("peak_rss_mb", "aligned"), "peer": ("peak_rss_mb",)}
+SNAPSHOT_IMAGES = 50  # the peer's mapper writes its model every this many registered images
 
 
 def world_of(frames: int) -> WorldSettings:
@@ -132,6 +141,7 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument("--one", choices=("ours", "peer"), help=argparse.SUPPRESS)
     p.add_argument("--length", type=int, help=argparse.SUPPRESS)
     p.add_argument("--out", type=Path, help=argparse.SUPPRESS)
+    p.add_argument("--resume", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     try:
         args.lengths = sorted({int(n) for n in str(args.frames).split(",") if n.strip()})
@@ -255,9 +265,11 @@ def read_colmap_text_images(path: Path) -> dict[str, np.ndarray]:
 
 
 def peer_commands(
-    colmap: str, work: Path, images: Path, camera: Camera, threads: int
+    colmap: str, work: Path, images: Path, camera: Camera, threads: int, resume: Path | None
 ) -> list[tuple[str, list[str]]]:
-    """EgoLoc's COLMAP 3.8 pose commands (loop detection off: no vocabulary tree here)."""
+    """EgoLoc's COLMAP 3.8 pose commands (loop detection off: no vocabulary tree here). The
+    mapper also writes a snapshot of its model every :data:`SNAPSHOT_IMAGES` registered
+    images into ``work/snapshots``, and continues from the snapshot ``resume`` when given."""
     db, sparse = work / "database.db", work / "sparse"
     params = ",".join(f"{v:.10g}" for v in camera.params)
     return [
@@ -295,37 +307,98 @@ def peer_commands(
                 "--image_path", str(images),
                 "--output_path", str(sparse),
                 "--Mapper.num_threads", str(threads),
+                "--Mapper.snapshot_path", str(work / "snapshots"),
+                "--Mapper.snapshot_images_freq", str(SNAPSHOT_IMAGES),
+                *(["--input_path", str(resume)] if resume is not None else []),
             ],
         ),
     ]  # fmt: skip
 
 
 def run_steps(
-    commands: Sequence[tuple[str, list[str]]], budget_s: float | None
-) -> tuple[dict[str, float], dict[str, Any] | None]:
-    """Run the ``(step, argv)`` commands in turn: the seconds of each step, and ``None``, or,
-    when ``budget_s`` ran out first, ``{"step", "after_s"}`` for the step that was stopped
-    (its seconds so far are in the first dict)."""
+    commands: Sequence[tuple[str, list[str]]], budget_s: float | None, logs: Path
+) -> tuple[dict[str, float], dict[str, Any] | None, dict[str, float]]:
+    """Run the ``(step, argv)`` commands in turn, each writing its output to
+    ``logs/<step>.log`` (appended to): the seconds of each step; ``None``, or, when ``budget_s``
+    ran out first, ``{"step", "after_s"}`` for the step that was stopped (its seconds so far are
+    in the first dict); and when each step started (seconds since the epoch)."""
     steps: dict[str, float] = {}
+    started: dict[str, float] = {}
     start = time.perf_counter()
     for step, argv in commands:
         t = time.perf_counter()
+        started[step] = time.time()
         left = None if budget_s is None else max(budget_s - (t - start), 0.0)
-        try:
-            done = subprocess.run(argv, capture_output=True, text=True, timeout=left)
-        except subprocess.TimeoutExpired:  # subprocess.run has killed it
-            steps[step] = time.perf_counter() - t
-            return steps, {"step": step, "after_s": time.perf_counter() - start}
+        log_path = logs / f"{step}.log"
+        with log_path.open("a") as out:
+            out.write(f"# {time.strftime('%Y-%m-%d %H:%M:%S')} {' '.join(argv)}\n")
+            out.flush()
+            try:
+                done = subprocess.run(argv, stdout=out, stderr=subprocess.STDOUT, timeout=left)
+            except subprocess.TimeoutExpired:  # subprocess.run has killed it
+                steps[step] = time.perf_counter() - t
+                return steps, {"step": step, "after_s": time.perf_counter() - start}, started
         steps[step] = time.perf_counter() - t
         if done.returncode != 0:
-            tail = done.stderr.strip()[-400:]
-            raise RuntimeError(f"the peer's {step} ({argv[1]}) failed: {tail}")
-    return steps, None
+            tail = log_path.read_text(errors="replace").strip()[-400:]
+            raise RuntimeError(f"the peer's {step} ({argv[1]}) failed, see {log_path}: {tail}")
+    return steps, None, started
+
+
+def snapshot_images(model: Path) -> int:
+    """How many registered images a COLMAP binary model folder holds (the count that opens
+    its ``images.bin``; 0 when it cannot be read)."""
+    try:
+        with (model / "images.bin").open("rb") as f:
+            head = f.read(8)
+    except OSError:
+        return 0
+    return int.from_bytes(head, "little") if len(head) == 8 else 0
+
+
+def written_at(folder: Path) -> float:
+    """When the last file of ``folder`` was written (seconds since the epoch; 0 if empty)."""
+    return max((f.stat().st_mtime for f in folder.iterdir()), default=0.0)
+
+
+def resume_snapshot(snapshots: Path) -> tuple[Path, float] | None:
+    """The mapper's snapshot to continue from, and when it was written (seconds since the
+    epoch): the last one of its first model (a snapshot with fewer images than the one before
+    it belongs to a model begun after the first ended, and continuing from it would lose that
+    first model); ``None`` when there is no readable snapshot."""
+    if not snapshots.is_dir():
+        return None
+    found = [(written_at(f), snapshot_images(f), f) for f in snapshots.iterdir()]
+    chosen = None
+    for written, n, folder in sorted(found):
+        if n == 0:
+            continue
+        if chosen is not None and n < chosen[1]:
+            break
+        chosen = (written, n, folder)
+    return None if chosen is None else (chosen[2], chosen[0])
+
+
+def carried_over(record: dict[str, Any]) -> dict[str, float]:
+    """The seconds of the peer's work that a run continuing the stopped ``record`` keeps: its
+    ``s_per_step`` (the steps finished, and of the stopped mapper, its work up to the snapshot
+    the next run continues from). A record stopped before the mapper keeps nothing (the
+    matcher's half-written database cannot be continued, so the length starts again), nor does
+    the mapper of a record from before the mapper wrote snapshots (one without ``parts``)."""
+    stopped = record.get("stopped")
+    if not isinstance(stopped, dict) or stopped.get("step") != "mapping":
+        return {}
+    kept = {k: float(v) for k, v in record["s_per_step"].items()}
+    if "parts" not in record:
+        kept["mapping"] = 0.0
+    return kept
 
 
 def run_peer(args: argparse.Namespace, frames: int) -> dict[str, Any]:
     """Pose the clip of one length with EgoLoc's COLMAP commands; errors after a fit to the
-    true centres (the largest model: COLMAP's mapper may split the clip)."""
+    true centres (the largest model: COLMAP's mapper may split the clip). With ``args.resume``,
+    continue the stopped record at ``args.out``: where its mapper was stopped, only the mapper
+    runs again, from its last snapshot (:func:`carried_over`, :func:`resume_snapshot`)."""
     manifest = make_world(args, frames)
     clip_uid = sorted(load_world(manifest)["clips"])[0]
     truth = load_clip_truth(manifest, clip_uid)
@@ -335,25 +408,77 @@ def run_peer(args: argparse.Namespace, frames: int) -> dict[str, Any]:
         (settings.width, settings.height)
     ].camera
     work = args.work / f"peer-{frames}"
-    if work.exists():
-        shutil.rmtree(work)
-    images = work / "images"
-    images.mkdir(parents=True)
-    names = {}
-    for fn, path in clip_frames(manifest.frames, clip_uid):
-        name = f"{fn:06d}{Path(path).suffix}"
-        os.symlink(Path(path).resolve(), images / name)
-        names[name] = fn
+    images, snapshots = work / "images", work / "snapshots"
+    clip = {
+        f"{fn:06d}{Path(path).suffix}": (fn, path)
+        for fn, path in clip_frames(manifest.frames, clip_uid)
+    }
+    names = {name: fn for name, (fn, _) in clip.items()}
+    earlier: dict[str, Any] = read_json(args.out) if args.resume else {}
+    carried = carried_over(earlier) if earlier else {}
+    if carried and not ((work / "database.db").is_file() and images.is_dir()):
+        log.warning("peer: %d frames: %s lacks the database; starting again", frames, work)
+        carried = {}
+    resume = resume_snapshot(snapshots) if carried else None
+    if carried:
+        parts = list(earlier.get("parts") or [{
+            "budget_s": earlier["measured_with"].get("budget_s"),
+            "ran_s": earlier["s_per_step"],
+            "stopped": earlier["stopped"],
+            "continued_from": None,
+        }])  # fmt: skip
+        for folder in snapshots.iterdir() if snapshots.is_dir() else ():
+            if resume is None or written_at(folder) > resume[1]:  # written after: lost work
+                shutil.rmtree(folder)
+        shutil.rmtree(work / "sparse", ignore_errors=True)
+        log.info("peer: %d frames: continuing the mapper from %s",
+                 frames, resume[0] if resume else "the start")  # fmt: skip
+    else:
+        parts = []
+        if work.exists():
+            shutil.rmtree(work)
+        images.mkdir(parents=True)
+        for name, (_, path) in clip.items():
+            os.symlink(Path(path).resolve(), images / name)
     (work / "sparse").mkdir()
-    commands = peer_commands(args.colmap, work, images, camera, args.threads)
-    steps, stopped = run_steps(commands, args.peer_budget_s)
+    snapshots.mkdir(exist_ok=True)
+    commands = peer_commands(
+        args.colmap, work, images, camera, args.threads, resume[0] if resume else None
+    )
+    steps, stopped, started = run_steps(commands[-1:] if carried else commands,
+                                        args.peer_budget_s, work)  # fmt: skip
+    parts.append({
+        "budget_s": args.peer_budget_s,
+        "ran_s": steps,
+        "stopped": stopped,
+        "continued_from": None if resume is None
+        else {"snapshot": resume[0].name, "images": snapshot_images(resume[0])},
+    })  # fmt: skip
+    counted = dict(carried)
+    for step, seconds in steps.items():
+        counted[step] = counted.get(step, 0.0) + seconds
     if stopped is not None:
+        record: dict[str, Any] = {"frames": frames, "total_s": None, "parts": parts}
+        after = sum(carried.values()) + sum(steps.values())
+        stopped["after_s"] = max(after, float(earlier["stopped"]["after_s"]) if carried else 0.0)
+        if stopped["step"] == "mapping":
+            latest = resume_snapshot(snapshots)
+            kept = 0.0
+            if latest is not None and latest[1] >= started["mapping"]:
+                kept = latest[1] - started["mapping"]
+            counted["mapping"] = carried.get("mapping", 0.0) + kept
+            record["resume_from"] = None if latest is None else {
+                "snapshot": latest[0].name, "images": snapshot_images(latest[0]),
+            }  # fmt: skip
         none = dict.fromkeys(("posed_fraction", *ERROR_KEYS, "models"))
-        return {"frames": frames, "total_s": None, "s_per_step": steps, "stopped": stopped, **none}
+        return {**record, "s_per_step": counted, "stopped": stopped, **none}
+    # a mapper continued from a snapshot writes the one model it continued into sparse/ itself
+    sparse = work / "sparse"
+    models = [sparse] if (sparse / "images.bin").is_file() else sorted(sparse.iterdir())
     best: dict[str, np.ndarray] = {}
-    for model in sorted((work / "sparse").iterdir()):
+    for model in models:
         text = work / "text" / model.name
-        text.mkdir(parents=True)
+        text.mkdir(parents=True, exist_ok=True)
         subprocess.run(
             [args.colmap, "model_converter", "--input_path", str(model), "--output_path",
              str(text), "--output_type", "TXT"],
@@ -369,11 +494,13 @@ def run_peer(args: argparse.Namespace, frames: int) -> dict[str, Any]:
     )
     return {
         "frames": frames,
-        "total_s": float(sum(steps.values())),
-        "s_per_step": steps,
+        "total_s": float(sum(counted.values())),
+        "s_per_step": counted,
+        "stopped": None,
+        "parts": parts,
         "posed_fraction": len(best) / len(names),
         **errors,
-        "models": len(list((work / "sparse").iterdir())),
+        "models": len(models),
         "alignment": "least-squares similarity to the true camera centres",
     }
 
@@ -391,7 +518,6 @@ def measured_with(args: argparse.Namespace, mode: str, frames: int) -> dict[str,
         setup["sfm"] = dataclasses.asdict(SfMConfig(num_threads=args.threads))
     else:
         setup["colmap"] = args.colmap
-        setup["budget_s"] = args.peer_budget_s
     normalised: dict[str, Any] = json.loads(json.dumps(setup))  # tuples as JSON reads them
     return normalised
 
@@ -399,8 +525,9 @@ def measured_with(args: argparse.Namespace, mode: str, frames: int) -> dict[str,
 def earlier_record(path: Path, setup: dict[str, Any], fresh: bool) -> dict[str, Any] | None:
     """The record at ``path`` when it was measured with ``setup`` (and ``fresh`` is off),
     marked ``"reused"``; ``None`` when there is none, it is unreadable, or its settings
-    differ. The peer's budget differing does not count where neither budget stopped it: a
-    run that finished within both is the same measurement."""
+    differ. The peer's budget plays no part: it bounds one run, and a record that a budget
+    stopped is continued by the next run (:func:`run_child`). Records from before the budget
+    left the settings still carry it; it is ignored."""
     if fresh or not path.is_file():
         return None
     try:
@@ -408,43 +535,40 @@ def earlier_record(path: Path, setup: dict[str, Any], fresh: bool) -> dict[str, 
     except (OSError, ValueError, EgolocError):  # unreadable or cut short: measure again
         return None
     before = earlier.get("measured_with")
-    if not isinstance(before, dict):
+    if not isinstance(before, dict) or {**before, "budget_s": None} != {**setup, "budget_s": None}:
         return None
-    budget, new_budget = before.get("budget_s"), setup.get("budget_s")
-    if {**before, "budget_s": None} != {**setup, "budget_s": None}:
-        return None
-    if budget != new_budget:
-        total = earlier.get("total_s")
-        if earlier.get("stopped") is not None or not isinstance(total, (int, float)):
-            return None
-        if new_budget is not None and total > new_budget:
-            return None
     if any(k not in earlier for k in RECORD_KEYS[setup["mode"]]):
         return None
     return {**earlier, "reused": True}
 
 
-def child_args(args: argparse.Namespace, mode: str, frames: int, out: Path) -> list[str]:
+def child_args(
+    args: argparse.Namespace, mode: str, frames: int, out: Path, resume: bool = False
+) -> list[str]:
     """The command-line arguments of the process that measures one length: every setting
-    its record depends on (:func:`measured_with`), the length and where to write."""
+    its record depends on (:func:`measured_with`), the length, where to write, and whether to
+    continue the stopped record there."""
     argv = ["--seed", str(args.seed), "--json", str(args.json), "--work", str(args.work)]
     argv += ["--threads", str(args.threads), "--colmap", args.colmap]
     if args.peer_budget_s is not None:
         argv += ["--peer-budget-s", str(args.peer_budget_s)]
+    argv += ["--resume"] if resume else []
     return [*argv, "--one", mode, "--length", str(frames), "--out", str(out)]
 
 
 def run_child(args: argparse.Namespace, mode: str, frames: int) -> dict[str, Any]:
-    """Run one length in a process of its own; its record with ``peak_rss_mb`` added (the
-    record of an earlier run with the same settings, unless ``--fresh``)."""
+    """Run one length in a process of its own; its record with ``peak_rss_mb`` added. The
+    record of an earlier run with the same settings is reused (unless ``--fresh``), or, where
+    a budget stopped it, continued."""
     out = args.work / f"{mode}-{frames}.json"
     setup = measured_with(args, mode, frames)
     earlier = earlier_record(out, setup, args.fresh)
-    if earlier is not None:
+    if earlier is not None and earlier.get("stopped") is None:
         log.info("%s: %d frames: reusing %s", mode, frames, out)
         return earlier
-    argv = [sys.executable, __file__, *child_args(args, mode, frames, out)]
-    log.info("%s: %d frames", mode, frames)
+    resume = earlier is not None
+    argv = [sys.executable, __file__, *child_args(args, mode, frames, out, resume)]
+    log.info("%s: %d frames%s", mode, frames, ": continuing where it was stopped" * resume)
     proc = subprocess.Popen(argv)
     _, status, usage = os.wait4(proc.pid, 0)
     proc.returncode = os.waitstatus_to_exitcode(status)
@@ -453,6 +577,8 @@ def run_child(args: argparse.Namespace, mode: str, frames: int) -> dict[str, Any
     record: dict[str, Any] = read_json(out)
     child_rss = record.pop("children_peak_rss_kb", 0)
     record["peak_rss_mb"] = max(usage.ru_maxrss, child_rss) / 1024  # Linux: kilobytes
+    if earlier is not None and record.get("parts") and len(record["parts"]) > 1:
+        record["peak_rss_mb"] = max(record["peak_rss_mb"], earlier["peak_rss_mb"])
     record["measured_with"] = setup
     write_json(out, record)
     return record

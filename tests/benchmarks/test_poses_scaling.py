@@ -4,6 +4,7 @@ peer's COLMAP text model."""
 from __future__ import annotations
 
 import importlib.util
+import os
 import sys
 from pathlib import Path
 
@@ -103,38 +104,140 @@ def test_a_length_measured_with_the_same_settings_is_reused_and_only_then(tmp_pa
     assert "sfm" not in peer and bench.earlier_record(path, peer, fresh=False) is None
     budgeted = bench.measured_with(argparse.Namespace(**{**vars(args), "peer_budget_s": 60.0}),
                                    "peer", 1200)  # fmt: skip
-    assert budgeted != peer
+    assert budgeted == peer  # a budget bounds one run; it is not a setting of the record
     peer_path = tmp_path / "peer-1200.json"
-    bench.write_json(peer_path, {"frames": 1200, "total_s": 50.0, "stopped": None,
-                                 "peak_rss_mb": 90.0, "measured_with": peer})  # fmt: skip
-    # it finished within the new budget: the same measurement
-    assert bench.earlier_record(peer_path, budgeted, fresh=False) is not None
-    bench.write_json(peer_path, {"frames": 1200, "total_s": 70.0, "stopped": None,
-                                 "peak_rss_mb": 90.0, "measured_with": peer})  # fmt: skip
-    assert bench.earlier_record(peer_path, budgeted, fresh=False) is None  # 60 s would stop it
     bench.write_json(peer_path, {"frames": 1200, "total_s": None, "peak_rss_mb": 90.0,
                                  "stopped": {"step": "mapping", "after_s": 60.0},
-                                 "measured_with": budgeted})  # fmt: skip
-    assert bench.earlier_record(peer_path, budgeted, fresh=False) is not None
-    # a record stopped by a budget is not the full measurement
-    assert bench.earlier_record(peer_path, peer, fresh=False) is None
+                                 "measured_with": {**peer, "budget_s": 60.0}})  # fmt: skip
+    # a stopped record from before the budget left the settings is still found (to continue)
+    found = bench.earlier_record(peer_path, peer, fresh=False)
+    assert found is not None and found["stopped"]["step"] == "mapping"
     path.write_text('{"frames": 1200, "total')  # cut short
     assert bench.earlier_record(path, setup, fresh=False) is None
 
 
-def test_the_budget_stops_the_step_it_runs_out_in():
-    quick = [sys.executable, "-c", "pass"]
+def test_the_budget_stops_the_step_it_runs_out_in(tmp_path):
+    quick = [sys.executable, "-c", "print('done')"]
     slow = [sys.executable, "-c", "import time; time.sleep(60)"]
-    steps, stopped = bench.run_steps([("features", quick), ("matching", slow),
-                                      ("mapping", quick)], budget_s=1.0)  # fmt: skip
+    steps, stopped, started = bench.run_steps([("features", quick), ("matching", slow),
+                                               ("mapping", quick)], 1.0, tmp_path)  # fmt: skip
     assert stopped is not None and stopped["step"] == "matching"
     assert 1.0 <= stopped["after_s"] < 30.0  # killed at the budget, not after the sleep
-    assert sorted(steps) == ["features", "matching"]  # mapping never started
-    steps, stopped = bench.run_steps([("features", quick), ("mapping", quick)], budget_s=None)
+    assert sorted(steps) == sorted(started) == ["features", "matching"]  # mapping never started
+    assert started["features"] <= started["matching"]
+    steps, stopped, _ = bench.run_steps([("features", quick), ("mapping", quick)], None, tmp_path)
     assert stopped is None and sorted(steps) == ["features", "mapping"]
+    log = (tmp_path / "features.log").read_text().splitlines()
+    assert [ln for ln in log if not ln.startswith("#")] == ["done", "done"]  # appended to
     failing = [sys.executable, "-c", "import sys; sys.exit('no database')"]
-    with pytest.raises(RuntimeError, match="matching.*no database"):
-        bench.run_steps([("matching", failing)], budget_s=None)
+    with pytest.raises(RuntimeError, match="(?s)matching.*matching.log.*no database"):
+        bench.run_steps([("matching", failing)], None, tmp_path)
+
+
+def _snapshot(folder: Path, images: int, written: float) -> Path:
+    folder.mkdir(parents=True)
+    for name in ("cameras.bin", "images.bin", "points3D.bin"):
+        data = images.to_bytes(8, "little") if name == "images.bin" else b""
+        (folder / name).write_bytes(data)
+        os.utime(folder / name, (written, written))
+    return folder
+
+
+def test_the_mapper_continues_from_the_last_snapshot_of_its_first_model(tmp_path):
+    snaps = tmp_path / "snapshots"
+    assert bench.resume_snapshot(snaps) is None  # no folder yet
+    # COLMAP names snapshots by a timestamp that can overflow: their order is their times
+    _snapshot(snaps / "-200", 50, 1000.0)
+    _snapshot(snaps / "-900", 100, 1010.0)
+    _snapshot(snaps / "-100", 150, 1020.0)
+    (snaps / "-050").mkdir()  # begun when the budget stopped the mapper: nothing in it
+    assert bench.resume_snapshot(snaps) == (snaps / "-100", 1020.0)
+    assert bench.snapshot_images(snaps / "-100") == 150
+    # a later, smaller snapshot is a second model: continuing from it would lose the first
+    _snapshot(snaps / "-300", 50, 1030.0)
+    assert bench.resume_snapshot(snaps) == (snaps / "-100", 1020.0)
+
+
+def test_what_a_continued_peer_run_keeps():
+    stopped = {"step": "mapping", "after_s": 900.0}
+    old = {"s_per_step": {"features": 10.0, "matching": 90.0, "mapping": 800.0},
+           "stopped": stopped}  # fmt: skip
+    # from before the mapper wrote snapshots: its 800 s cannot be continued
+    assert bench.carried_over(old) == {"features": 10.0, "matching": 90.0, "mapping": 0.0}
+    new = {**old, "s_per_step": {**old["s_per_step"], "mapping": 700.0}, "parts": [{}]}
+    assert bench.carried_over(new) == {"features": 10.0, "matching": 90.0, "mapping": 700.0}
+    in_matching = {**new, "stopped": {"step": "matching", "after_s": 50.0}}
+    assert bench.carried_over(in_matching) == {}  # a half-matched database: start again
+    assert bench.carried_over({**new, "stopped": None}) == {}
+
+
+FAKE_COLMAP = """#!{python}
+# A stand-in for COLMAP's command line: the mapper registers one image every 0.05 s and writes
+# a snapshot (an images.bin that opens with its count) as COLMAP does.
+import os, sys, time
+cmd, argv = sys.argv[1], sys.argv[2:]
+opt = dict(zip(argv[0::2], argv[1::2]))
+def model(folder, names):
+    os.makedirs(folder, exist_ok=True)
+    with open(os.path.join(folder, "images.bin"), "wb") as f:
+        f.write(len(names).to_bytes(8, "little") + "\\n".join(names).encode())
+if cmd == "feature_extractor":
+    open(opt["--database_path"], "w").close()
+elif cmd == "mapper":
+    print("mapper", " ".join(argv))
+    names = sorted(os.listdir(opt["--image_path"]))
+    done = []
+    if "--input_path" in opt:
+        done = open(opt["--input_path"] + "/images.bin", "rb").read()[8:].decode().split()
+    freq = int(opt["--Mapper.snapshot_images_freq"])
+    for name in names[len(done):]:
+        time.sleep(0.05)
+        done.append(name)
+        if len(done) % freq == 0:
+            model(os.path.join(opt["--Mapper.snapshot_path"], str(-time.time_ns())), done)
+    model(opt["--output_path"] if "--input_path" in opt else opt["--output_path"] + "/0", done)
+elif cmd == "model_converter":
+    names = open(os.path.join(opt["--input_path"], "images.bin"), "rb").read()[8:].decode().split()
+    os.makedirs(opt["--output_path"], exist_ok=True)
+    with open(os.path.join(opt["--output_path"], "images.txt"), "w") as f:
+        for i, name in enumerate(names):
+            f.write(f"{{i + 1}} 1 0 0 0 {{i % 3}} {{i // 3}} {{i % 5}} 1 {{name}}\\n\\n")
+"""
+
+
+def test_a_stopped_peer_is_continued_from_its_mappers_snapshot(tmp_path, monkeypatch):
+    colmap = tmp_path / "colmap"
+    colmap.write_text(FAKE_COLMAP.format(python=sys.executable))
+    colmap.chmod(0o755)
+    monkeypatch.setattr(bench, "SNAPSHOT_IMAGES", 5)
+    out = tmp_path / "work" / "peer-30.json"
+    argv = ["--seed", "3", "--json", str(tmp_path / "s.json"), "--work", str(tmp_path / "work"),
+            "--colmap", str(colmap), "--peer-budget-s", "1.0"]  # fmt: skip
+    args = bench.parse_args([*argv, "--one", "peer", "--length", "30", "--out", str(out)])
+    first = bench.run_peer(args, 30)  # 30 images at 0.05 s: the budget stops it midway
+    assert first["stopped"]["step"] == "mapping" and first["total_s"] is None
+    kept_images = first["resume_from"]["images"]
+    assert kept_images > 0 and kept_images % 5 == 0 and kept_images < 30
+    ran = first["parts"][0]["ran_s"]["mapping"]
+    assert 0 < first["s_per_step"]["mapping"] < ran  # only the work up to the snapshot counts
+    assert first["stopped"]["after_s"] >= sum(first["parts"][0]["ran_s"].values())
+    bench.write_json(out, {**first, "peak_rss_mb": 1.0, "measured_with": {}})
+    again = bench.parse_args([*argv[:-2], "--resume", "--one", "peer", "--length", "30",
+                              "--out", str(out)])  # fmt: skip
+    done = bench.run_peer(again, 30)
+    assert done["stopped"] is None and done["posed_fraction"] == 1.0 and done["models"] == 1
+    assert [p["continued_from"] for p in done["parts"]] == [
+        None,
+        {"snapshot": first["resume_from"]["snapshot"], "images": kept_images},
+    ]
+    assert sorted(done["parts"][1]["ran_s"]) == ["mapping"]  # features and matching kept
+    assert done["s_per_step"]["features"] == first["s_per_step"]["features"]
+    assert done["s_per_step"]["mapping"] == pytest.approx(
+        first["s_per_step"]["mapping"] + done["parts"][1]["ran_s"]["mapping"]
+    )
+    assert done["total_s"] == pytest.approx(sum(done["s_per_step"].values()))
+    log = (tmp_path / "work" / "peer-30" / "mapping.log").read_text()
+    assert log.count("--input_path") == 2  # the command line (#) and the fake's echo of it
 
 
 def _errors(median, p90, rot):
@@ -183,7 +286,9 @@ def test_the_measuring_process_gets_every_setting_its_record_depends_on(tmp_path
     child = bench.parse_args(bench.child_args(args, "peer", 1200, out))
     assert (child.one, child.length, child.out) == ("peer", 1200, out)
     assert bench.measured_with(child, "peer", 1200) == bench.measured_with(args, "peer", 1200)
-    assert child.peer_budget_s == 60.0
+    assert child.peer_budget_s == 60.0 and not child.resume
+    resumed = bench.parse_args(bench.child_args(args, "peer", 1200, out, resume=True))
+    assert resumed.resume
     unbudgeted = bench.parse_args(bench.child_args(bench.parse_args(argv[:4]), "ours", 300, out))
     assert unbudgeted.peer_budget_s is None
 
