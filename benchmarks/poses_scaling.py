@@ -696,7 +696,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         for r in peer:
             if r.get("stopped"):
                 where = f"{r['stopped']['step']} after {r['stopped']['after_s']:.0f} s"
-                print(f"peer at {r['frames']} frames: stopped by the budget in {where}")
+                snap = r.get("resume_from")
+                kept = f"; a rerun continues from {snap['images']} images" if snap else ""
+                print(f"peer at {r['frames']} frames: stopped by the budget in {where}{kept}")
         print(f"speedup_vs_peer: {result['speedup_vs_peer']}")
         print(f"speedup_vs_peer_at_least: {result['speedup_vs_peer_at_least']}")
         print(f"vs_peer: {json.dumps(result['vs_peer'])}")
