@@ -72,7 +72,7 @@ import shutil
 import subprocess
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -361,22 +361,41 @@ def written_at(folder: Path) -> float:
     return max((f.stat().st_mtime for f in folder.iterdir()), default=0.0)
 
 
-def resume_snapshot(snapshots: Path) -> tuple[Path, float] | None:
+def model_readable(model: Path) -> bool:
+    """Whether the COLMAP model in ``model`` reads whole (a snapshot that the budget's kill cut
+    short does not: pycolmap then raises ``IndexError`` or ``ValueError``)."""
+    import pycolmap
+
+    try:
+        pycolmap.Reconstruction(str(model))
+    except (IndexError, ValueError, RuntimeError, OSError):
+        return False
+    return True
+
+
+def resume_snapshot(
+    snapshots: Path, readable: Callable[[Path], bool] | None = None
+) -> tuple[Path, float] | None:
     """The mapper's snapshot to continue from, and when it was written (seconds since the
-    epoch): the last one of its first model (a snapshot with fewer images than the one before
-    it belongs to a model begun after the first ended, and continuing from it would lose that
-    first model); ``None`` when there is no readable snapshot."""
+    epoch): the last one of its first model that is ``readable`` (a snapshot with fewer images
+    than the one before it belongs to a model begun after the first ended, and continuing from
+    it would lose that first model); ``None`` when there is no such snapshot. ``readable``
+    defaults to :func:`model_readable`."""
     if not snapshots.is_dir():
         return None
+    readable = readable or model_readable
     found = [(written_at(f), snapshot_images(f), f) for f in snapshots.iterdir()]
-    chosen = None
+    first: list[tuple[float, int, Path]] = []
     for written, n, folder in sorted(found):
         if n == 0:
             continue
-        if chosen is not None and n < chosen[1]:
+        if first and n < first[-1][1]:
             break
-        chosen = (written, n, folder)
-    return None if chosen is None else (chosen[2], chosen[0])
+        first.append((written, n, folder))
+    for written, _, folder in reversed(first):
+        if readable(folder):
+            return folder, written
+    return None
 
 
 def carried_over(record: dict[str, Any]) -> dict[str, float]:

@@ -145,17 +145,47 @@ def _snapshot(folder: Path, images: int, written: float) -> Path:
 
 def test_the_mapper_continues_from_the_last_snapshot_of_its_first_model(tmp_path):
     snaps = tmp_path / "snapshots"
-    assert bench.resume_snapshot(snaps) is None  # no folder yet
+    assert bench.resume_snapshot(snaps, readable=lambda _: True) is None  # no folder yet
     # COLMAP names snapshots by a timestamp that can overflow: their order is their times
     _snapshot(snaps / "-200", 50, 1000.0)
     _snapshot(snaps / "-900", 100, 1010.0)
     _snapshot(snaps / "-100", 150, 1020.0)
     (snaps / "-050").mkdir()  # begun when the budget stopped the mapper: nothing in it
-    assert bench.resume_snapshot(snaps) == (snaps / "-100", 1020.0)
+    assert bench.resume_snapshot(snaps, readable=lambda _: True) == (snaps / "-100", 1020.0)
     assert bench.snapshot_images(snaps / "-100") == 150
+    # one the kill cut short in the middle of its files is passed over for the one before
+    assert bench.resume_snapshot(snaps, readable=lambda f: f.name != "-100") == (
+        snaps / "-900",
+        1010.0,
+    )
     # a later, smaller snapshot is a second model: continuing from it would lose the first
     _snapshot(snaps / "-300", 50, 1030.0)
-    assert bench.resume_snapshot(snaps) == (snaps / "-100", 1020.0)
+    assert bench.resume_snapshot(snaps, readable=lambda _: True) == (snaps / "-100", 1020.0)
+    assert bench.resume_snapshot(snaps, readable=lambda _: False) is None
+
+
+def test_a_snapshot_cut_short_does_not_read(tmp_path):
+    import pycolmap
+
+    from egoloc.geometry.camera import Camera
+
+    rec = pycolmap.Reconstruction()
+    cam = Camera.radial_fisheye(240.0, 240.0, 180.0, 0.06, 0.0, 480, 360).to_colmap()
+    cam.camera_id = 1
+    rec.add_camera_with_trivial_rig(cam)
+    for i in range(1, 4):
+        rigid = pycolmap.Rigid3d(pycolmap.Rotation3d(), np.array([0.1 * i, 0.0, 0.0]))
+        image = pycolmap.Image(name=f"{i:06d}.jpg", camera_id=1, image_id=i)
+        rec.add_image_with_trivial_frame(image, rigid)
+    rec.add_point3D(np.array([0.0, 0.0, 3.0]), pycolmap.Track(), np.zeros(3, dtype=np.uint8))
+    model = tmp_path / "snapshot"
+    model.mkdir()
+    rec.write(str(model))
+    assert bench.model_readable(model) and bench.snapshot_images(model) == 3
+    images = model / "images.bin"
+    images.write_bytes(images.read_bytes()[: images.stat().st_size // 2])
+    assert not bench.model_readable(model)
+    assert not bench.model_readable(tmp_path / "absent")
 
 
 def test_what_a_continued_peer_run_keeps():
@@ -172,8 +202,9 @@ def test_what_a_continued_peer_run_keeps():
 
 
 FAKE_COLMAP = """#!{python}
-# A stand-in for COLMAP's command line: the mapper registers one image every 0.05 s and writes
-# a snapshot (an images.bin that opens with its count) as COLMAP does.
+# A stand-in for COLMAP's command line: the mapper registers one image every 0.01 s and writes
+# a snapshot (an images.bin that opens with its count) as COLMAP does; started from scratch,
+# it stalls after 12 images (a long bundle adjustment) for the budget to stop it there.
 import os, sys, time
 cmd, argv = sys.argv[1], sys.argv[2:]
 opt = dict(zip(argv[0::2], argv[1::2]))
@@ -191,7 +222,7 @@ elif cmd == "mapper":
         done = open(opt["--input_path"] + "/images.bin", "rb").read()[8:].decode().split()
     freq = int(opt["--Mapper.snapshot_images_freq"])
     for name in names[len(done):]:
-        time.sleep(0.05)
+        time.sleep(0.01 if len(done) != 12 or "--input_path" in opt else 600)
         done.append(name)
         if len(done) % freq == 0:
             model(os.path.join(opt["--Mapper.snapshot_path"], str(-time.time_ns())), done)
@@ -210,14 +241,15 @@ def test_a_stopped_peer_is_continued_from_its_mappers_snapshot(tmp_path, monkeyp
     colmap.write_text(FAKE_COLMAP.format(python=sys.executable))
     colmap.chmod(0o755)
     monkeypatch.setattr(bench, "SNAPSHOT_IMAGES", 5)
+    monkeypatch.setattr(bench, "model_readable", lambda folder: bench.snapshot_images(folder) > 0)
     out = tmp_path / "work" / "peer-30.json"
     argv = ["--seed", "3", "--json", str(tmp_path / "s.json"), "--work", str(tmp_path / "work"),
-            "--colmap", str(colmap), "--peer-budget-s", "1.0"]  # fmt: skip
+            "--colmap", str(colmap), "--peer-budget-s", "10"]  # fmt: skip
     args = bench.parse_args([*argv, "--one", "peer", "--length", "30", "--out", str(out)])
-    first = bench.run_peer(args, 30)  # 30 images at 0.05 s: the budget stops it midway
+    first = bench.run_peer(args, 30)  # the budget stops the mapper where it stalls
     assert first["stopped"]["step"] == "mapping" and first["total_s"] is None
     kept_images = first["resume_from"]["images"]
-    assert kept_images > 0 and kept_images % 5 == 0 and kept_images < 30
+    assert kept_images == 10  # its snapshots: 5 and 10 images
     ran = first["parts"][0]["ran_s"]["mapping"]
     assert 0 < first["s_per_step"]["mapping"] < ran  # only the work up to the snapshot counts
     assert first["stopped"]["after_s"] >= sum(first["parts"][0]["ran_s"].values())
