@@ -85,12 +85,13 @@ from egoloc.data.manifest import Manifest
 from egoloc.data.synthetic.export import generate_world
 from egoloc.data.synthetic.settings import WorldSettings
 from egoloc.data.synthetic.truth import load_clip_truth, load_world
-from egoloc.errors import EgolocError
+from egoloc.errors import EgolocError, InputError
 from egoloc.geometry.camera import Camera
 from egoloc.geometry.clip_poses import pose_clip
 from egoloc.geometry.pose import camera_center, rotation_angle_deg
 from egoloc.geometry.registration import ReferenceRenderings
 from egoloc.geometry.sfm.config import SfMConfig
+from egoloc.geometry.sfm.mapping import read_model
 from egoloc.geometry.sim3 import estimate_sim3
 from egoloc.pipeline import clip_frames
 from egoloc.utils.io import read_json, write_json
@@ -363,12 +364,10 @@ def written_at(folder: Path) -> float:
 
 def model_readable(model: Path) -> bool:
     """Whether the COLMAP model in ``model`` reads whole (a snapshot that the budget's kill cut
-    short does not: pycolmap then raises ``IndexError`` or ``ValueError``)."""
-    import pycolmap
-
+    short does not)."""
     try:
-        pycolmap.Reconstruction(str(model))
-    except (IndexError, ValueError, RuntimeError, OSError):
+        read_model(model)
+    except InputError:
         return False
     return True
 

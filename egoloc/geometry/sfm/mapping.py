@@ -152,23 +152,33 @@ def extend_model(
     )
 
 
+def read_model(folder: Path) -> pycolmap.Reconstruction:
+    """The COLMAP model in ``folder``.
+
+    Raises:
+        InputError: naming ``folder`` when COLMAP cannot read it (a file missing, cut short or
+            changed).
+    """
+    try:
+        return pycolmap.Reconstruction(folder)
+    except (ValueError, IndexError, RuntimeError) as e:  # what pycolmap raises on bad files
+        raise InputError(folder, None, "a COLMAP model as the mapper wrote it",
+                         f"unreadable: {e}") from e  # fmt: skip
+
+
 def load_models(out_dir: Path) -> list[pycolmap.Reconstruction]:
     """The models :func:`run_mapping` or :func:`extend_model` wrote, largest first.
 
     Raises:
-        InputError: naming the model folder that COLMAP cannot read (a file missing, cut
-            short or changed: their writes are atomic, so only from outside).
+        InputError: naming the model folder that COLMAP cannot read (their writes are atomic,
+            so only from outside: :func:`read_model`).
     """
     if not out_dir.is_dir():
         return []
-    models = []
-    for k in sorted(int(p.name) for p in out_dir.iterdir() if p.name.isdigit()):
-        try:
-            models.append(pycolmap.Reconstruction(out_dir / str(k)))
-        except (ValueError, IndexError, RuntimeError) as e:  # what pycolmap raises on bad files
-            raise InputError(out_dir / str(k), None, "a COLMAP model as the mapper wrote it",
-                             f"unreadable: {e}") from e  # fmt: skip
-    return models
+    return [
+        read_model(out_dir / str(k))
+        for k in sorted(int(p.name) for p in out_dir.iterdir() if p.name.isdigit())
+    ]
 
 
 def merge_models(
