@@ -48,12 +48,15 @@ that snapshot; the work after it is done again. So a mapper that needs longer th
 session can be measured over several (each part also reloads the database once, seconds
 against hours). A stopped matcher's half-written database cannot be continued: the length
 starts again. COLMAP writes only the continued model of a continued mapper, so its other
-models, if any, are not counted.
+models, if any, are not counted. An interrupt (Ctrl-C, i.e. SIGINT to the run's process group)
+stops the peer as its budget does, with ``"interrupted": true`` in ``stopped``: the length in
+progress records where it stopped, the longer peer lengths are not run, and the run writes
+its figures so far; a later run continues the length.
 
 Each length's record is kept in the work folder (``ours-N.json``, ``peer-N.json``) with the
 settings it was measured with; a later run with the same seed, threads and settings reuses a
 finished record instead of measuring again (``"reused": true`` in its record; ``--fresh``
-measures every length anew). An interrupted run loses only the part it was in.
+measures every length anew). A run killed outright loses only the length it was in.
 
 Usage::
 
@@ -321,8 +324,9 @@ def run_steps(
 ) -> tuple[dict[str, float], dict[str, Any] | None, dict[str, float]]:
     """Run the ``(step, argv)`` commands in turn, each writing its output to
     ``logs/<step>.log`` (appended to): the seconds of each step; ``None``, or, when ``budget_s``
-    ran out first, ``{"step", "after_s"}`` for the step that was stopped (its seconds so far are
-    in the first dict); and when each step started (seconds since the epoch)."""
+    ran out first or an interrupt came, ``{"step", "after_s"}`` for the step that was stopped
+    (``"interrupted": True`` added for an interrupt; its seconds so far are in the first dict);
+    and when each step started (seconds since the epoch)."""
     steps: dict[str, float] = {}
     started: dict[str, float] = {}
     start = time.perf_counter()
@@ -336,9 +340,12 @@ def run_steps(
             out.flush()
             try:
                 done = subprocess.run(argv, stdout=out, stderr=subprocess.STDOUT, timeout=left)
-            except subprocess.TimeoutExpired:  # subprocess.run has killed it
+            except (subprocess.TimeoutExpired, KeyboardInterrupt) as e:  # run has killed it
                 steps[step] = time.perf_counter() - t
-                return steps, {"step": step, "after_s": time.perf_counter() - start}, started
+                stopped = {"step": step, "after_s": time.perf_counter() - start}
+                if isinstance(e, KeyboardInterrupt):
+                    stopped["interrupted"] = True
+                return steps, stopped, started
         steps[step] = time.perf_counter() - t
         if done.returncode != 0:
             tail = log_path.read_text(errors="replace").strip()[-400:]
@@ -588,10 +595,20 @@ def run_child(args: argparse.Namespace, mode: str, frames: int) -> dict[str, Any
     argv = [sys.executable, __file__, *child_args(args, mode, frames, out, resume)]
     log.info("%s: %d frames%s", mode, frames, ": continuing where it was stopped" * resume)
     proc = subprocess.Popen(argv)
-    _, status, usage = os.wait4(proc.pid, 0)
+    interrupted = False
+    while True:
+        try:
+            _, status, usage = os.wait4(proc.pid, 0)
+            break
+        except KeyboardInterrupt:  # the child has it too, and records where it stopped
+            interrupted = True
     proc.returncode = os.waitstatus_to_exitcode(status)
     if proc.returncode != 0:
-        raise SystemExit(f"{mode} at {frames} frames failed (exit {proc.returncode})")
+        raise SystemExit(
+            f"{mode} at {frames} frames "
+            + (f"interrupted: {out} not written" if interrupted else "failed")
+            + f" (exit {proc.returncode})"
+        )
     record: dict[str, Any] = read_json(out)
     child_rss = record.pop("children_peak_rss_kb", 0)
     record["peak_rss_mb"] = max(usage.ru_maxrss, child_rss) / 1024  # Linux: kilobytes
@@ -679,7 +696,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.one is not None:
         import resource
 
-        record = (run_ours if args.one == "ours" else run_peer)(args, args.length)
+        try:
+            record = (run_ours if args.one == "ours" else run_peer)(args, args.length)
+        except KeyboardInterrupt:  # where the peer's step was running, run_peer recorded it
+            return 130
         record["children_peak_rss_kb"] = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
         write_json(args.out, record)
         return 0
@@ -701,7 +721,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     }
     print(table("egoloc (default configuration)", ours))
     if args.peer:
-        peer = [run_child(args, "peer", n) for n in args.peer_lengths]
+        peer = []
+        for n in args.peer_lengths:
+            peer.append(run_child(args, "peer", n))
+            if (peer[-1].get("stopped") or {}).get("interrupted"):
+                break  # the longer lengths are not run
         result["peer"] = {
             "commands": "COLMAP 3.8: feature_extractor, sequential_matcher (no loop "
             "detection), mapper",
@@ -716,7 +740,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                 where = f"{r['stopped']['step']} after {r['stopped']['after_s']:.0f} s"
                 snap = r.get("resume_from")
                 kept = f"; a rerun continues from {snap['images']} images" if snap else ""
-                print(f"peer at {r['frames']} frames: stopped by the budget in {where}{kept}")
+                by = "an interrupt" if r["stopped"].get("interrupted") else "the budget"
+                print(f"peer at {r['frames']} frames: stopped by {by} in {where}{kept}")
         print(f"speedup_vs_peer: {result['speedup_vs_peer']}")
         print(f"speedup_vs_peer_at_least: {result['speedup_vs_peer_at_least']}")
         print(f"vs_peer: {json.dumps(result['vs_peer'])}")

@@ -5,7 +5,10 @@ from __future__ import annotations
 
 import importlib.util
 import os
+import signal
 import sys
+import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -270,6 +273,49 @@ def test_a_stopped_peer_is_continued_from_its_mappers_snapshot(tmp_path, monkeyp
     assert done["total_s"] == pytest.approx(sum(done["s_per_step"].values()))
     log = (tmp_path / "work" / "peer-30" / "mapping.log").read_text()
     assert log.count("--input_path") == 2  # the command line (#) and the fake's echo of it
+
+
+def _interrupt_when(ready):
+    """A thread that sends this process SIGINT (a Ctrl-C) once ``ready()`` holds."""
+
+    def watch():
+        deadline = time.monotonic() + 60
+        while not ready() and time.monotonic() < deadline:
+            time.sleep(0.02)
+        os.kill(os.getpid(), signal.SIGINT)
+
+    thread = threading.Thread(target=watch, daemon=True)
+    thread.start()
+    return thread
+
+
+def test_an_interrupted_peer_records_where_it_stopped_and_is_continued(tmp_path, monkeypatch):
+    colmap = tmp_path / "colmap"
+    colmap.write_text(FAKE_COLMAP.format(python=sys.executable))
+    colmap.chmod(0o755)
+    monkeypatch.setattr(bench, "SNAPSHOT_IMAGES", 5)
+    monkeypatch.setattr(bench, "model_readable", lambda folder: bench.snapshot_images(folder) > 0)
+    out = tmp_path / "work" / "peer-30.json"
+    snapshots = tmp_path / "work" / "peer-30" / "snapshots"
+    argv = ["--seed", "3", "--json", str(tmp_path / "s.json"), "--work", str(tmp_path / "work"),
+            "--colmap", str(colmap)]  # fmt: skip
+    args = bench.parse_args([*argv, "--one", "peer", "--length", "30", "--out", str(out)])
+    # no budget: Ctrl-C comes once the mapper has stalled after its 10-image snapshot
+    watcher = _interrupt_when(lambda: snapshots.is_dir() and len(list(snapshots.iterdir())) == 2)
+    try:
+        first = bench.run_peer(args, 30)
+    except KeyboardInterrupt:
+        pytest.fail("the interrupt reached past run_peer: nothing was recorded")
+    watcher.join()
+    assert first["stopped"]["step"] == "mapping" and first["stopped"]["interrupted"] is True
+    assert first["total_s"] is None and first["resume_from"]["images"] == 10
+    assert first["stopped"]["after_s"] < 60  # the fake mapper was killed, not waited for
+    bench.write_json(out, {**first, "peak_rss_mb": 1.0, "measured_with": {}})
+    again = bench.parse_args([*argv, "--resume", "--one", "peer", "--length", "30",
+                              "--out", str(out)])  # fmt: skip
+    done = bench.run_peer(again, 30)
+    assert done["stopped"] is None and done["posed_fraction"] == 1.0
+    assert done["parts"][1]["continued_from"]["images"] == 10
 
 
 def _errors(median, p90, rot):
