@@ -239,15 +239,23 @@ elif cmd == "model_converter":
 """
 
 
-def test_a_stopped_peer_is_continued_from_its_mappers_snapshot(tmp_path, monkeypatch):
+@pytest.fixture
+def fake_peer(tmp_path, monkeypatch):
+    """The stand-in ``colmap`` program, snapshots every 5 images that read when they hold
+    any, and the arguments of a 30-frame peer run in ``tmp_path``: ``(argv, out)``."""
     colmap = tmp_path / "colmap"
     colmap.write_text(FAKE_COLMAP.format(python=sys.executable))
     colmap.chmod(0o755)
     monkeypatch.setattr(bench, "SNAPSHOT_IMAGES", 5)
     monkeypatch.setattr(bench, "model_readable", lambda folder: bench.snapshot_images(folder) > 0)
-    out = tmp_path / "work" / "peer-30.json"
     argv = ["--seed", "3", "--json", str(tmp_path / "s.json"), "--work", str(tmp_path / "work"),
-            "--colmap", str(colmap), "--peer-budget-s", "10"]  # fmt: skip
+            "--colmap", str(colmap)]  # fmt: skip
+    return argv, tmp_path / "work" / "peer-30.json"
+
+
+def test_a_stopped_peer_is_continued_from_its_mappers_snapshot(tmp_path, fake_peer):
+    base, out = fake_peer
+    argv = [*base, "--peer-budget-s", "10"]
     args = bench.parse_args([*argv, "--one", "peer", "--length", "30", "--out", str(out)])
     first = bench.run_peer(args, 30)  # the budget stops the mapper where it stalls
     assert first["stopped"]["step"] == "mapping" and first["total_s"] is None
@@ -257,7 +265,7 @@ def test_a_stopped_peer_is_continued_from_its_mappers_snapshot(tmp_path, monkeyp
     assert 0 < first["s_per_step"]["mapping"] < ran  # only the work up to the snapshot counts
     assert first["stopped"]["after_s"] >= sum(first["parts"][0]["ran_s"].values())
     bench.write_json(out, {**first, "peak_rss_mb": 1.0, "measured_with": {}})
-    again = bench.parse_args([*argv[:-2], "--resume", "--one", "peer", "--length", "30",
+    again = bench.parse_args([*base, "--resume", "--one", "peer", "--length", "30",
                               "--out", str(out)])  # fmt: skip
     done = bench.run_peer(again, 30)
     assert done["stopped"] is None and done["posed_fraction"] == 1.0 and done["models"] == 1
@@ -289,16 +297,9 @@ def _interrupt_when(ready):
     return thread
 
 
-def test_an_interrupted_peer_records_where_it_stopped_and_is_continued(tmp_path, monkeypatch):
-    colmap = tmp_path / "colmap"
-    colmap.write_text(FAKE_COLMAP.format(python=sys.executable))
-    colmap.chmod(0o755)
-    monkeypatch.setattr(bench, "SNAPSHOT_IMAGES", 5)
-    monkeypatch.setattr(bench, "model_readable", lambda folder: bench.snapshot_images(folder) > 0)
-    out = tmp_path / "work" / "peer-30.json"
+def test_an_interrupted_peer_records_where_it_stopped_and_is_continued(tmp_path, fake_peer):
+    argv, out = fake_peer
     snapshots = tmp_path / "work" / "peer-30" / "snapshots"
-    argv = ["--seed", "3", "--json", str(tmp_path / "s.json"), "--work", str(tmp_path / "work"),
-            "--colmap", str(colmap)]  # fmt: skip
     args = bench.parse_args([*argv, "--one", "peer", "--length", "30", "--out", str(out)])
     # no budget: Ctrl-C comes once the mapper has stalled after its 10-image snapshot
     watcher = _interrupt_when(lambda: snapshots.is_dir() and len(list(snapshots.iterdir())) == 2)
