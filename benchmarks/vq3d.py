@@ -9,8 +9,10 @@ place not checked in colour before the query frame; ``support_all``: a place's s
 over all its frames, not its best few; ``views_point``: the response views back-projected for
 the answer instead of the decided place; ``no_triangulate``/``triangulate`` and
 ``expansion``/``no_expansion``: the default with the triangulation of depthless candidates, or
-the clip as extra queries, switched). ``decision_s_per_clip`` gives each row's decision time:
-the cost of the expansion's second pass.
+the clip as extra queries, switched; ``crop_view``: each query's best proposals scored again
+by the crop view, :attr:`egoloc.retrieval.scoring.ScoringConfig.crop_view`).
+``decision_s_per_clip`` gives each row's decision time: the cost of the expansion's second
+pass.
 
 Per configuration the JSON also has, from the world's truth (:mod:`egoloc.diagnostics`): the
 median L2 and the answers over 1 m (``median_l2``, ``over_1m``), the queries in each failure
@@ -54,7 +56,7 @@ from egoloc.geometry.sfm.config import SfMConfig
 from egoloc.models.module import DEFAULT_CHECKPOINT
 from egoloc.pipeline import Dataset, PipelineConfig, run_dataset
 from egoloc.retrieval.peaks import PeakConfig
-from egoloc.retrieval.scoring import ScoringConfig
+from egoloc.retrieval.scoring import CROP_VIEW, ScoringConfig
 from egoloc.stages.models import load_models
 from egoloc.utils.io import write_json
 from egoloc.vq3d import LocalizationConfig
@@ -141,6 +143,10 @@ def main(argv: list[str] | None = None) -> int:
         ),
         "expansion" if not decided.expansion else "no_expansion": dataclasses.replace(
             default, consensus=dataclasses.replace(decided, expansion=not decided.expansion)
+        ),
+        # each query's best proposals scored again by the crop view (a scoring pass of its own)
+        "crop_view": dataclasses.replace(
+            default, scoring=dataclasses.replace(scoring, crop_view=CROP_VIEW)
         ),
     }
     out: dict[str, Any] = {

@@ -14,14 +14,17 @@
   default without each of its colour parts (the candidates' colour agreement with the crop,
   the colour check of the crop's place, the support of a place's best few frames), with the
   response views back-projected instead of the decided place as the answer, without the
-  triangulation of candidates that have no depth, and with the clip's
-  confident views as extra visual queries for a second scoring pass (query expansion).
+  triangulation of candidates that have no depth, with the clip's
+  confident views as extra visual queries for a second scoring pass (query expansion), and
+  with each query's best proposals scored again by the crop view
+  (:attr:`egoloc.retrieval.scoring.ScoringConfig.crop_view`).
 
 The per-frame rows (``strategy``, ``aggregation``, ``window``) turn the clip-level decision off,
 so that they measure what they name.
 
 Poses and retrieval scores are computed once per clip (the pipeline's caches); every row only
 re-runs peak selection and localisation, so a table costs seconds once the base run is done.
+The crop-view row is the exception: it scores every clip once more, into a cache of its own.
 The ``network`` row needs depth weights (``--depth-weights``); without them it is reported as
 skipped rather than run with random weights. Each table is written as Markdown and all as
 JSON (``ablations.md``, ``ablations.json``).
@@ -44,6 +47,7 @@ from egoloc.pipeline import (
     predictions_for,
     run_dataset,
 )
+from egoloc.retrieval.scoring import CROP_VIEW
 from egoloc.stages.models import Models, load_models
 from egoloc.utils.argv import underscored
 from egoloc.utils.io import atomic_write, write_json
@@ -134,6 +138,12 @@ TABLES: dict[str, list[tuple[str, Variant]]] = {
         (
             f"default {_TOGGLE[_DECIDE.expansion]} the clip as extra queries (expansion)",
             _consensus(expansion=not _DECIDE.expansion),
+        ),
+        (
+            f"default, each query's {CROP_VIEW} best proposals scored by the crop view",
+            lambda c: dataclasses.replace(
+                c, scoring=dataclasses.replace(c.scoring, crop_view=CROP_VIEW)
+            ),
         ),
     ],
 }

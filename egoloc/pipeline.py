@@ -15,7 +15,7 @@ and :func:`run_dataset` runs it over a dataset's clips (optionally one shard of 
 Work folder (``work_dir``)::
 
     <clip_uid>/sfm/            the pose stage (database, models, poses.npz/json; resumable)
-    <clip_uid>/vq2d_scores.npz the retrieval cache (resumable)
+    <clip_uid>/vq2d_scores.npz the retrieval cache (resumable; .crop<M>.npz with the crop view)
     <clip_uid>/result.json     the clip's selected frames and locations (rewritten each run;
                                cheap, so ablations re-run it with other settings)
 

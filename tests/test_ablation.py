@@ -6,6 +6,7 @@ import dataclasses
 
 from egoloc.ablation import TABLES, format_tables
 from egoloc.pipeline import PipelineConfig
+from egoloc.retrieval.scoring import CROP_VIEW
 
 
 def _rows(table: str) -> dict[str, PipelineConfig]:
@@ -25,7 +26,7 @@ def test_the_tables_have_the_papers_rows():
 
 def test_the_decision_table_adds_one_part_at_a_time():
     rows = list(_rows("decision").values())
-    assert [c.decides_by_clip for c in rows] == [False] + [True] * 9
+    assert [c.decides_by_clip for c in rows] == [False] + [True] * 10
     assert [c.consensus.crop_radius > 0 for c in rows[1:4]] == [False, False, True]
     assert [c.consensus.crop_colour > 0 for c in rows[1:4]] == [False, False, True]
     assert [c.consensus.recency for c in rows[1:3]] == [1.0, PipelineConfig().consensus.recency]
@@ -37,7 +38,7 @@ def test_the_decision_table_adds_one_part_at_a_time():
 
     # then one part of the default switched each: the colour weights, the colour check of the
     # crop's place, the support of the best few frames, the place as the answer,
-    # triangulation, query expansion
+    # triangulation, query expansion, the crop view
     assert default.consensus.appearance > 0 and rows[4] == switched(appearance=0.0)
     assert default.consensus.crop_colour > 0 and rows[5] == switched(crop_colour=0.0)
     assert default.consensus.support_views > 0 and rows[6] == switched(support_views=0)
@@ -47,6 +48,11 @@ def test_the_decision_table_adds_one_part_at_a_time():
     assert rows[8] == switched(triangulate=not default.consensus.triangulate)
     assert rows[9].consensus.expansion != default.consensus.expansion
     assert rows[9].scoring_settings.proposals == rows[9].consensus.expansion
+    # and the proposals scored by the crop view (the default scores by the frame view)
+    assert default.scoring.crop_view == 0
+    assert rows[10] == dataclasses.replace(
+        default, scoring=dataclasses.replace(default.scoring, crop_view=CROP_VIEW)
+    )
 
 
 def test_fusing_rows_select_several_views_and_change_only_their_setting():

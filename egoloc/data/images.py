@@ -6,7 +6,8 @@ Conventions (owned here):
 - A visual crop is the annotated box grown by ``context`` pixels on every side and resized
   (stretched) to ``size x size`` (:func:`prepare_crop`, the exact preprocessing used at
   inference; the paper: 16 px of context, 256 px). Parts of the grown box outside the frame
-  repeat the border pixels.
+  repeat the border pixels. :func:`crop_boxes` cuts many boxes of a frame tensor the same way
+  at once (the crop view of proposals at inference).
 - Training augments the crop (:func:`augment_crop`, in the spirit of the Ego4D baseline): a
   rotation, a jitter of the box's scale and position, brightness and contrast, drawn from the
   random generator it is given.
@@ -22,7 +23,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 
 from egoloc.data.ego4d.records import FrameBox
 from egoloc.errors import InputError
@@ -105,6 +106,39 @@ def prepare_crop(
     """
     box = check_box(box_xyxy, image.shape[1], image.shape[0], "visual crop", "box")
     return image_to_tensor(_warp_crop(image, box, context, size))
+
+
+def crop_boxes(image: Tensor, boxes: Tensor, context: int, size: int) -> Tensor:
+    """Many boxes of one frame cut out as :func:`prepare_crop` cuts a visual crop, at once.
+
+    The same geometry (the box grown by ``context`` pixels on every side, stretched to ``size x
+    size``, bilinear, border pixels repeated), on the frame tensor and without the ``uint8``
+    rounding of :func:`prepare_crop`'s warp.
+
+    Args:
+        image: ``(3, H, W)`` float frame.
+        boxes: ``(M, 4)`` x1, y1, x2, y2 in the frame's pixels (finite, ``x2 > x1``, ``y2 > y1``).
+        context: pixels added on every side of each box.
+        size: side of each square crop.
+
+    Returns:
+        ``(M, 3, size, size)``, of ``image``'s dtype.
+    """
+    _, h, w = image.shape
+    b = boxes.to(image).reshape(-1, 4)
+    lo, hi = b[:, :2] - context, b[:, 2:] + context  # (M, 2) each: x, y
+    # crop pixel k samples the continuous point lo + (k + 0.5) / size * (hi - lo); grid_sample
+    # with align_corners=False maps -1 and 1 to the frame's outer edges 0 and W (or H)
+    t = (torch.arange(size, dtype=image.dtype, device=image.device) + 0.5) / size
+    points = lo[:, None, :] + t[None, :, None] * (hi - lo)[:, None, :]  # (M, size, 2)
+    norm = 2.0 * points / image.new_tensor([w, h]) - 1.0
+    grid = torch.stack(
+        torch.broadcast_tensors(norm[:, None, :, 0], norm[:, :, None, 1]), dim=-1
+    )  # (M, size, size, 2): x varies along columns, y along rows
+    frames = image[None].expand(len(b), -1, -1, -1)
+    return nn.functional.grid_sample(
+        frames, grid, mode="bilinear", padding_mode="border", align_corners=False
+    )
 
 
 @dataclass

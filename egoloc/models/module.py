@@ -34,7 +34,7 @@ from lightning import LightningModule
 from lightning.pytorch.utilities.types import OptimizerLRSchedulerConfig
 from torch import Tensor, nn
 
-from egoloc.data.images import prepare_crop
+from egoloc.data.images import crop_boxes, prepare_crop
 from egoloc.errors import InputError
 from egoloc.models.detector import ASSETS_DIR, DetectorConfig, FrozenDetector, read_checkpoint
 from egoloc.models.labels import (
@@ -498,6 +498,15 @@ class RetrievalModel(nn.Module):
     def embed_crops(self, crops: Tensor) -> Tensor:
         """Query embeddings ``(Q, D)`` of crops ``(Q, 3, s, s)``."""
         return self.head.embed(self.detector.crop_features(crops))
+
+    @torch.no_grad()
+    def embed_boxes(self, image: Tensor, boxes: Tensor) -> Tensor:
+        """Embeddings ``(M, D)`` of boxes ``(M, 4)`` (pixels) of a frame ``(3, H, W)`` (float in
+        [0, 1]) seen as visual crops are: each cut out with the crop's context and size
+        (:func:`egoloc.data.images.crop_boxes`) and embedded alone (:meth:`embed_crops`), so
+        that a small box is described by its own pixels, not by the frame's features around
+        it."""
+        return self.embed_crops(crop_boxes(image, boxes, self.crop.context, self.crop.size))
 
     @torch.no_grad()
     def score(self, query_emb: Tensor, prop_feats: Tensor) -> Tensor:

@@ -16,13 +16,28 @@ query's window is searched where it has frames, and the response says so in its 
 unreadable frame is skipped for every query (counted). A frame without any proposal has score 0
 and a NaN box.
 
-Cache: ``<cache_dir>/<clip_uid>/vq2d_scores.npz`` holds the per-frame scores and boxes of every
-query and how many of the clip's frames are done. It is written atomically every
-``ScoringConfig.save_every`` frames and at the end, and keyed by
+Cache: ``<cache_dir>/<clip_uid>/vq2d_scores.npz`` (``vq2d_scores.crop<M>.npz`` with the crop
+view, :func:`cache_file`, so that runs with and without it keep their own) holds the per-frame
+scores and boxes of every query and how many of the clip's frames are done. It is written
+atomically every ``ScoringConfig.save_every`` frames and at the end, and keyed by
 :func:`egoloc.utils.io.settings_hash` of the model identity, the crop settings, the query list
-(key, query frame, visual crop), the frames searched and the number of candidates kept; a
-killed run continues from the frames
-already scored, and a cache made by other settings is recomputed from scratch.
+(key, query frame, visual crop), the frames searched, the number of candidates kept and the
+crop view; a killed run continues from the frames already scored, and a cache made by other
+settings is recomputed from scratch.
+
+The crop view (``ScoringConfig.crop_view``): a proposal's RoI features come from the frame's p3
+map, where a box of 10 x 20 pixels covers one or two cells whose receptive field is mostly the
+box's surroundings, while the visual crop is embedded alone, cut out and stretched to ``s x s``.
+So the frame view compares the crop with the box's surroundings as much as with its object. The
+crop view embeds each query's
+``M`` best proposals the way the crop is embedded (:meth:`RetrievalModel.embed_boxes`, one
+backbone pass over ``s x s`` crops, the union of the queries' boxes once) and ranks them by
+that. On the response-track frames before the query frame of the tuning worlds 7 and 9 (the
+shipped head, objectness weight 0.3, ``M`` = 50), the object is the top-ranked proposal in 0.44
+of the frames of unmoved queries instead of 0.32, and among the ten best in 0.34 of the frames
+of moved ones instead of 0.26. The 3D answers of those worlds it left about where they were
+(mean L2 0.695, 0.351 and 0.723 m on worlds 7, 8 and 9 against 0.710, 0.289 and 0.687), so it
+is off by default.
 
 With ``ScoringConfig.proposals`` the cache also holds every frame's proposals (boxes,
 objectness and the head's embeddings, float16: about 100 kB a frame with the shipped model),
@@ -61,16 +76,25 @@ log = logging.getLogger("egoloc.retrieval")
 
 CACHE_NAME = "vq2d_scores.npz"
 CACHE_VERSION = 2
+CROP_VIEW = 50
+"""The crop view's ``M`` that the ablation and benchmark rows use (chosen on the tuning worlds
+7 and 9: all 200 proposals gain little more and cost 0.7x a detector pass; 50 cost 0.17x)."""
 
 
 @dataclass(frozen=True)
 class ScoringConfig:
-    """How a clip is scored (only ``candidates`` changes what is kept, so only it is in the
-    cache key).
+    """How a clip is scored (``candidates`` and ``crop_view`` change what is kept, so only they
+    are in the cache key).
 
     Args:
         candidates: the best-ranked proposals kept per query and frame (their boxes and
             similarities), for the clip-level decision; the first is the frame's box.
+        crop_view: 0 scores proposals by their RoI features on the frame (the paper). ``M > 0``
+            scores each query's ``M`` best-ranked of those again by the crop view
+            (:meth:`RetrievalModel.embed_boxes`: the box cut out and embedded as the visual crop
+            is) and ranks by that alone; its other proposals drop out. At least
+            ``candidates``. See the module docstring for why. With ``proposals``, the ones
+            kept for a second pass are those it embedded (for any query of the clip).
         proposals: keep every frame's proposals with their embeddings too (for a second
             pass with other queries; the module docstring gives the size).
         batch_size: frames per detector forward.
@@ -80,6 +104,7 @@ class ScoringConfig:
     """
 
     candidates: int = 10
+    crop_view: int = 0
     proposals: bool = False
     batch_size: int = 8
     num_workers: int = 0
@@ -92,6 +117,18 @@ class ScoringConfig:
                 raise InputError("scoring config", name, "an integer >= 1", getattr(self, name))
         if self.num_workers < 0:
             raise InputError("scoring config", "num_workers", "an integer >= 0", self.num_workers)
+        if self.crop_view and self.crop_view < self.candidates:
+            raise InputError(
+                "scoring config",
+                "crop_view",
+                f"0 or an integer >= candidates ({self.candidates})",
+                self.crop_view,
+            )
+
+
+def cache_file(config: ScoringConfig) -> str:
+    """The name of a clip's score cache for these settings (module docstring)."""
+    return CACHE_NAME if not config.crop_view else f"vq2d_scores.crop{config.crop_view}.npz"
 
 
 def model_identity(model: RetrievalModel) -> str:
@@ -185,6 +222,7 @@ def _cache_key(
     frames: np.ndarray,
     crops: Mapping[QueryKey, np.ndarray],
     candidates: int,
+    crop_view: int,
 ) -> str:
     def photo_id(key: QueryKey) -> str | None:
         photo = crops.get(key)
@@ -202,7 +240,9 @@ def _cache_key(
         )
         for q in queries
     ]
-    return settings_hash(CACHE_VERSION, model_id, described, frames, candidates)
+    # without the crop view the key is the one it was before the setting existed
+    views = [crop_view] if crop_view else []
+    return settings_hash(CACHE_VERSION, model_id, described, frames, candidates, *views)
 
 
 def _load_cache(
@@ -300,9 +340,14 @@ def score_clip(
     cache: Path | None = None
     key = ""
     if cache_dir is not None and frames.size:
-        cache = Path(cache_dir) / clip_uid / CACHE_NAME
+        cache = Path(cache_dir) / clip_uid / cache_file(config)
         key = _cache_key(
-            model_id or model_identity(model), queries, frames, photos, config.candidates
+            model_id or model_identity(model),
+            queries,
+            frames,
+            photos,
+            config.candidates,
+            config.crop_view,
         )
         cached = _load_cache(cache, key, arrays)
         if cached is not None:
@@ -341,7 +386,9 @@ def score_clip(
                     skipped[done + j] = True
                     log.warning("clip %s: frame %d skipped: %s", clip_uid, frame, error)
             if good:
-                _score_batch(model, q_emb, active, qf[active], good, columns, arrays)
+                _score_batch(
+                    model, q_emb, active, qf[active], good, columns, arrays, config.crop_view
+                )
             done += len(batch)
             bar.update(len(batch))
             if cache is not None and done - last_save >= config.save_every and done < frames.size:
@@ -367,6 +414,7 @@ def _score_batch(
     batch: list[tuple[int, torch.Tensor]],
     columns: list[int],
     arrays: dict[str, np.ndarray],
+    crop_view: int = 0,
 ) -> None:
     """Detect once per frame, embed every proposal once, score all active queries at once;
     per query and frame keep the ``C`` best-ranked proposals' boxes and similarities.
@@ -379,27 +427,28 @@ def _score_batch(
             best-ranked proposals (best first; 0 where the frame has fewer) for the queries
             searching it, and ``boxes (Q, N, C, 4)`` theirs (NaN where none); with
             ``prop_boxes (N, P, 4)``, ``prop_objectness (N, P)`` and ``prop_embeddings (N, P,
-            D)`` also every proposal of each frame.
+            D)`` also every proposal of each frame (with the crop view: those it embedded, the
+            others' boxes NaN).
+        crop_view: :attr:`ScoringConfig.crop_view`.
     """
     device = q_emb.device
     scores, boxes = arrays["scores"], arrays["boxes"]
-    out = model.detector([im.to(q_emb, non_blocking=True) for _, im in batch])
+    keep_props = "prop_embeddings" in arrays
+    images = [im.to(q_emb, non_blocking=True) for _, im in batch]
+    out = model.detector(images)
     counts = [len(b) for b in out.boxes]
     if sum(counts):
         embedded = model.head.embed(torch.cat(out.features))
         per_frame = model.similarity(q_emb, embedded).float().split(counts, 1)
-        if "prop_embeddings" in arrays:
+        if keep_props and not crop_view:
             for col, emb, frame_boxes, objectness in zip(
                 columns, embedded.split(counts), out.boxes, out.objectness, strict=True
             ):
-                n = min(len(frame_boxes), arrays["prop_boxes"].shape[1])
-                arrays["prop_boxes"][col, :n] = frame_boxes[:n].float().cpu().numpy()
-                arrays["prop_objectness"][col, :n] = objectness[:n].float().cpu().numpy()
-                arrays["prop_embeddings"][col, :n] = emb[:n].cpu().numpy().astype(np.float16)
+                _keep_proposals(arrays, col, frame_boxes, objectness, emb)
     else:
         per_frame = [None] * len(batch)
-    for (frame, _), col, frame_boxes, objectness, similarity in zip(
-        batch, columns, out.boxes, out.objectness, per_frame, strict=True
+    for (frame, _), image, col, frame_boxes, objectness, similarity in zip(
+        batch, images, columns, out.boxes, out.objectness, per_frame, strict=True
     ):
         searching = active_qf > frame
         rows = active[searching]
@@ -408,12 +457,73 @@ def _score_batch(
             continue
         similarity = similarity[torch.as_tensor(searching, device=device)]
         rank = model.score_config.rank(similarity, objectness)
+        if crop_view:
+            similarity, rank, viewed, emb = _crop_view(
+                model, q_emb[torch.as_tensor(searching, device=device)], image, frame_boxes,
+                objectness, rank, crop_view,
+            )  # fmt: skip
+            if keep_props:
+                _keep_proposals(arrays, col, frame_boxes, objectness, emb, viewed)
         # a stable sort: on ties the first proposal leads, as argmax would pick it
         idx = rank.sort(dim=1, descending=True, stable=True).indices[:, : scores.shape[2]]
         n = idx.shape[1]
         scores[rows, col] = 0.0
         scores[rows, col, :n] = similarity.gather(1, idx).cpu().numpy()
         boxes[rows, col, :n] = frame_boxes[idx].float().cpu().numpy()
+
+
+def _crop_view(
+    model: RetrievalModel,
+    q_emb: torch.Tensor,
+    image: torch.Tensor,
+    frame_boxes: torch.Tensor,
+    objectness: torch.Tensor,
+    rank: torch.Tensor,
+    crop_view: int,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Each query's ``crop_view`` best-ranked proposals of one frame scored again by the crop
+    view; the others drop out.
+
+    Args:
+        q_emb: ``(S, D)`` the searching queries; ``image``: the frame ``(3, H, W)``;
+            ``frame_boxes``: its ``N`` proposals ``(N, 4)``, ``objectness (N,)``.
+        rank: ``(S, N)`` the frame view's ranks.
+
+    Returns:
+        ``similarity (S, N)`` (0 where a query's crop view did not look), ``rank (S, N)`` (-1
+        there), the proposals embedded ``viewed (U,)`` (indices into ``N``, sorted: the union
+        of the queries' best) and their crop-view embeddings ``(U, D)``.
+    """
+    m = min(crop_view, rank.shape[1])
+    best = rank.sort(dim=1, descending=True, stable=True).indices[:, :m].contiguous()  # (S, m)
+    viewed = torch.unique(best)
+    emb = model.embed_boxes(image, frame_boxes[viewed])
+    seen = model.similarity(q_emb, emb).float().gather(1, torch.searchsorted(viewed, best))
+    similarity = torch.zeros_like(rank).scatter_(1, best, seen)
+    looked = torch.zeros_like(rank, dtype=torch.bool).scatter_(1, best, True)
+    rank = torch.where(looked, model.score_config.rank(similarity, objectness), -1.0)
+    return similarity, rank, viewed, emb
+
+
+def _keep_proposals(
+    arrays: dict[str, np.ndarray],
+    col: int,
+    frame_boxes: torch.Tensor,
+    objectness: torch.Tensor,
+    emb: torch.Tensor,
+    viewed: torch.Tensor | None = None,
+) -> None:
+    """Store a frame's proposals (boxes, objectness, embeddings ``(N or U, D)``) in column
+    ``col`` of the ``prop_*`` arrays; with ``viewed``, only those proposals have an embedding
+    and the others' boxes stay NaN."""
+    n = min(len(frame_boxes), arrays["prop_boxes"].shape[1])
+    arrays["prop_objectness"][col, :n] = objectness[:n].float().cpu().numpy()
+    rows = np.arange(n) if viewed is None else viewed.cpu().numpy()
+    rows_emb = emb[: len(rows)] if viewed is None else emb
+    inside = rows < n
+    arrays["prop_boxes"][col, rows[inside]] = frame_boxes[rows[inside]].float().cpu().numpy()
+    kept = rows_emb.cpu()[torch.from_numpy(inside)]
+    arrays["prop_embeddings"][col, rows[inside]] = kept.numpy().astype(np.float16)
 
 
 def _empty(p: PreparedQuery) -> QueryResponse:

@@ -6,7 +6,13 @@ import numpy as np
 import pytest
 import torch
 
-from egoloc.data.images import CropAugment, augment_crop, image_to_tensor, prepare_crop
+from egoloc.data.images import (
+    CropAugment,
+    augment_crop,
+    crop_boxes,
+    image_to_tensor,
+    prepare_crop,
+)
 from egoloc.errors import InputError
 
 W, H = 64, 48
@@ -33,6 +39,31 @@ def test_prepare_crop_copies_the_grown_box(ramp):
     # a non-square box is stretched to the square; a box at the border repeats the border
     wide = prepare_crop(ramp, [0, 0, 32, 8], context=4, size=16)
     assert wide.shape == (3, 16, 16) and 0 <= wide.min() and wide.max() <= 1
+
+
+def test_crop_boxes_cuts_each_box_as_the_visual_crop_is_cut():
+    rng = np.random.default_rng(3)
+    smooth = np.cumsum(np.cumsum(rng.integers(0, 3, (H, W, 3)), 0), 1)
+    image = (smooth * 255 / smooth.max()).astype(np.uint8)
+    # pixel-aligned, fractional, stretched, and grown past the frame's border on every side
+    boxes = np.array(
+        [
+            [10, 5, 18, 13],
+            [3.3, 7.7, 9.1, 30.4],
+            [0, 0, 32, 8],
+            [50.5, 30.2, 64, 48],
+            [20, 0, 21, 48],
+        ]
+    )
+    crops = crop_boxes(image_to_tensor(image), torch.tensor(boxes), context=4, size=12)
+    assert crops.shape == (5, 3, 12, 12)
+    for crop, box in zip(crops, boxes, strict=True):
+        # the same samples; prepare_crop's warp rounds to uint8 (half a level)
+        expected = prepare_crop(image, box, context=4, size=12)
+        assert float((crop - expected).abs().max()) * 255 <= 0.51
+    # context 0 on a pixel-aligned box copies its pixels exactly
+    exact = crop_boxes(image_to_tensor(image), torch.tensor([[10.0, 5, 18, 13]]), 0, 8)[0]
+    assert np.allclose(exact.permute(1, 2, 0).numpy() * 255, image[5:13, 10:18], atol=1e-3)
 
 
 @pytest.mark.parametrize(

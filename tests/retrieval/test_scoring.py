@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 from pathlib import Path
+from types import SimpleNamespace
 
 import cv2
 import numpy as np
@@ -23,6 +24,7 @@ from egoloc.cli import main as cli_main
 from egoloc.data.ego4d.records import ClipInfo, FrameBox, QueryKey
 from egoloc.data.ego4d.vq2d import VQ2DQuery, write_vq2d
 from egoloc.data.frames import FrameSource
+from egoloc.data.images import image_to_tensor
 from egoloc.data.manifest import Manifest
 from egoloc.errors import InputError
 from egoloc.models.detector import DetectorConfig, DetectorOutput, FrozenDetector
@@ -31,7 +33,7 @@ from egoloc.models.siamese import HeadConfig, SiameseHead
 from egoloc.retrieval.peaks import PeakConfig
 from egoloc.retrieval.result import VQ2DResult
 from egoloc.retrieval.retrieve import retrieve_dataset
-from egoloc.retrieval.scoring import CACHE_NAME, ScoringConfig, score_clip
+from egoloc.retrieval.scoring import CACHE_NAME, ScoringConfig, prepare_query, score_clip
 
 W, H = 64, 48  # frame files; the annotations' original frames are twice as large
 GREY = 100
@@ -73,6 +75,16 @@ class CountingDetector(nn.Module):
         return crops.mean((2, 3))[:, :, None, None]
 
 
+class SurroundingsDetector(CountingDetector):
+    """The quadrants again, but each one's feature is the whole frame's mean colour: a frame
+    view that sees the surroundings, not the box (as p3 RoI features of a small box do)."""
+
+    def forward(self, images: list[torch.Tensor]) -> DetectorOutput:
+        out = super().forward(images)
+        means = [im.mean((1, 2))[None, :, None, None].expand(4, -1, -1, -1) for im in images]
+        return dataclasses.replace(out, features=means)
+
+
 class ColourHead(nn.Module):
     def __init__(self) -> None:
         super().__init__()
@@ -97,6 +109,13 @@ class FakeModel(RetrievalModel):
     ) -> None:
         detector = CountingDetector(fail_after, objectness)
         super().__init__(detector, ColourHead(), CropConfig(context=2, size=16), score)
+
+
+class SurroundingsModel(RetrievalModel):
+    def __init__(self) -> None:
+        super().__init__(SurroundingsDetector(), ColourHead(), CropConfig(context=2, size=16))
+        self.detector.config = SimpleNamespace(num_proposals=4)  # what kept proposals need
+        self.head.config = SimpleNamespace(embed_dim=3)
 
 
 def frame_image(f: int) -> np.ndarray:
@@ -309,9 +328,59 @@ def test_worker_processes_give_the_same_scores(source: FrameSource) -> None:
     np.testing.assert_allclose(green.boxes, base[1].boxes)
 
 
+def test_the_crop_view_ranks_a_box_by_its_own_pixels(source: FrameSource) -> None:
+    green = (np.arange(40) >= 20) & (np.arange(40) <= 27)  # the green square, bottom-left
+    original = 2 * QUADRANTS.numpy()
+    # the frame view sees only the surroundings: every quadrant ties, the first one leads
+    (frame_view,) = score_clip(SurroundingsModel(), source, "clip-1", [GREEN_Q], QUIET)
+    np.testing.assert_allclose(frame_view.boxes[green], np.tile(original[0], (8, 1)))
+    # the crop view of all four quadrants finds the green one, each box embedded once
+    model = SurroundingsModel()
+    config = dataclasses.replace(QUIET, candidates=2, crop_view=4)
+    red, found = score_clip(model, source, "clip-1", [RED_Q, GREEN_Q], config)
+    np.testing.assert_allclose(found.boxes[green], np.tile(original[2], (8, 1)))
+    assert found.scores[green].min() > 0.9 and found.scores[~green].max() < 0.1
+    assert red.scores[10:18].min() > 0.9  # the red square is the top-left quadrant
+    # the two crops, then per frame the union of both queries' four boxes, once
+    assert model.detector.crop_calls == [2] + [4] * N_FRAMES
+    # with a crop view of two, the frame view's two best (quadrants 0 and 1, on the tie) are
+    # all that is looked at: the green quadrant drops out
+    narrow = dataclasses.replace(QUIET, candidates=2, crop_view=2)
+    (dropped,) = score_clip(SurroundingsModel(), source, "clip-1", [GREEN_Q], narrow)
+    looked = dropped.candidate_boxes[green].reshape(-1, 4)
+    assert {tuple(b) for b in looked.tolist()} == {tuple(original[0]), tuple(original[1])}
+    assert dropped.scores[green].max() < 0.1
+
+
+def test_the_crop_view_keeps_the_proposals_it_embedded(source: FrameSource, tmp_path) -> None:
+    config = dataclasses.replace(QUIET, candidates=1, crop_view=2, proposals=True)
+    (kept,) = score_clip(
+        SurroundingsModel(), source, "clip-1", [GREEN_Q], config, cache_dir=tmp_path, model_id="m"
+    )
+    props = kept.proposals
+    assert props is not None
+    # the two it looked at (the first two quadrants) have boxes; the others are NaN, so that a
+    # second pass never ranks a proposal the crop view did not embed
+    assert np.isfinite(props.boxes[:, :2]).all() and np.isnan(props.boxes[:, 2:]).all()
+    assert np.abs(props.embeddings[:, :2]).sum() > 0
+    # runs with and without the crop view keep their own caches, side by side
+    plain = SurroundingsModel()
+    score_clip(plain, source, "clip-1", [GREEN_Q], QUIET, cache_dir=tmp_path, model_id="m")
+    assert len(plain.detector.seen) == 40
+    assert sorted(p.name for p in (tmp_path / "clip-1").iterdir()) == [
+        "vq2d_scores.crop2.npz",
+        CACHE_NAME,
+    ]
+    again = SurroundingsModel()
+    score_clip(again, source, "clip-1", [GREEN_Q], config, cache_dir=tmp_path, model_id="m")
+    assert again.detector.seen == []
+
+
 def test_bad_config() -> None:
     with pytest.raises(InputError, match="scoring config: batch_size"):
         ScoringConfig(batch_size=0)
+    with pytest.raises(InputError, match="scoring config: crop_view"):
+        ScoringConfig(candidates=10, crop_view=5)
 
 
 TINY_DETECTOR = dict(
@@ -345,6 +414,22 @@ def test_real_detector_and_head(source: FrameSource) -> None:
         assert len(b) > 0
         assert np.all(b[:, :2] >= -1e-3) and np.all(b[:, 2] <= 2 * W + 1e-3)
         assert np.all(b[:, 3] <= 2 * H + 1e-3) and np.all(b[:, 2:] > b[:, :2])
+    # the crop view: the boxes it keeps are the frame view's, each scored as its crop is
+    cropped = dataclasses.replace(QUIET, candidates=2, crop_view=4, proposals=True)
+    (viewed,) = score_clip(model, source, "clip-1", [RED_Q], cropped)
+    (framed,) = score_clip(model, source, "clip-1", [RED_Q], QUIET)
+    frame, box = 12, viewed.boxes[12]
+    assert not np.allclose(viewed.scores, framed.scores)
+    image = image_to_tensor(source.read("clip-1", frame))
+    alone = model.similarity(
+        model.embed_crops(prepare_query(model, source, RED_Q).crop[None]),
+        model.embed_boxes(image, torch.tensor(box[None] / 2)),  # frame-file pixels
+    )
+    assert float(alone) == pytest.approx(float(viewed.scores[frame]), abs=1e-5)
+    props = viewed.proposals
+    assert props is not None
+    looked = np.isfinite(props.boxes).all(2).sum(1)  # the crop view's 4 best of 16
+    assert looked.max() <= 4 and looked.min() >= 2
 
 
 # ----------------------------------------------------------------------------- dataset runner
