@@ -444,7 +444,8 @@ def _score_batch(
             for col, emb, frame_boxes, objectness in zip(
                 columns, embedded.split(counts), out.boxes, out.objectness, strict=True
             ):
-                _keep_proposals(arrays, col, frame_boxes, objectness, emb)
+                every = torch.arange(len(frame_boxes), device=frame_boxes.device)
+                _keep_proposals(arrays, col, frame_boxes, objectness, every, emb)
     else:
         per_frame = [None] * len(batch)
     for (frame, _), image, col, frame_boxes, objectness, similarity in zip(
@@ -455,15 +456,15 @@ def _score_batch(
         if similarity is None or similarity.shape[1] == 0:  # no proposal in this frame
             scores[rows, col] = 0.0
             continue
-        similarity = similarity[torch.as_tensor(searching, device=device)]
+        mask = torch.as_tensor(searching, device=device)
+        similarity = similarity[mask]
         rank = model.score_config.rank(similarity, objectness)
         if crop_view:
             similarity, rank, viewed, emb = _crop_view(
-                model, q_emb[torch.as_tensor(searching, device=device)], image, frame_boxes,
-                objectness, rank, crop_view,
-            )  # fmt: skip
+                model, q_emb[mask], image, frame_boxes, objectness, rank, crop_view
+            )
             if keep_props:
-                _keep_proposals(arrays, col, frame_boxes, objectness, emb, viewed)
+                _keep_proposals(arrays, col, frame_boxes, objectness, viewed, emb)
         # a stable sort: on ties the first proposal leads, as argmax would pick it
         idx = rank.sort(dim=1, descending=True, stable=True).indices[:, : scores.shape[2]]
         n = idx.shape[1]
@@ -510,20 +511,21 @@ def _keep_proposals(
     col: int,
     frame_boxes: torch.Tensor,
     objectness: torch.Tensor,
+    rows: torch.Tensor,
     emb: torch.Tensor,
-    viewed: torch.Tensor | None = None,
 ) -> None:
-    """Store a frame's proposals (boxes, objectness, embeddings ``(N or U, D)``) in column
-    ``col`` of the ``prop_*`` arrays; with ``viewed``, only those proposals have an embedding
-    and the others' boxes stay NaN."""
-    n = min(len(frame_boxes), arrays["prop_boxes"].shape[1])
-    arrays["prop_objectness"][col, :n] = objectness[:n].float().cpu().numpy()
-    rows = np.arange(n) if viewed is None else viewed.cpu().numpy()
-    rows_emb = emb[: len(rows)] if viewed is None else emb
-    inside = rows < n
-    arrays["prop_boxes"][col, rows[inside]] = frame_boxes[rows[inside]].float().cpu().numpy()
-    kept = rows_emb.cpu()[torch.from_numpy(inside)]
-    arrays["prop_embeddings"][col, rows[inside]] = kept.numpy().astype(np.float16)
+    """Store a frame's proposals in column ``col`` of the ``prop_*`` arrays: the objectness of
+    all, the boxes and embeddings ``emb (R, D)`` of those at ``rows (R,)`` (indices into the
+    frame's proposals); the others' boxes stay NaN, as do any beyond the arrays' ``P``."""
+    p = arrays["prop_boxes"].shape[1]
+    arrays["prop_objectness"][col, : min(len(frame_boxes), p)] = (
+        objectness[:p].float().cpu().numpy()
+    )
+    inside = rows < p
+    kept = rows[inside]
+    at = kept.cpu().numpy()
+    arrays["prop_boxes"][col, at] = frame_boxes[kept].float().cpu().numpy()
+    arrays["prop_embeddings"][col, at] = emb[inside].cpu().numpy().astype(np.float16)
 
 
 def _empty(p: PreparedQuery) -> QueryResponse:
