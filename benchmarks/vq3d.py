@@ -19,9 +19,10 @@ median L2 and the answers over 1 m (``median_l2``, ``over_1m``), the queries in 
 class (``classes``: wrong object, right object but off, no depth, no pose, not found), and the
 same figures for the queries whose object was carried during the clip (``moved``) and the
 others (``unmoved``), and how often the object was on offer on its true response track
-(``track_candidates``: a kept candidate covers the true box; ``track_lifted``: a candidate the
-decision lifted to 3D does; :func:`egoloc.diagnostics.track_recall`), which tells a detector
-that never offered the object from a decision that passed it over.
+(``track_proposed``: one of the frame's proposals covers the true box; ``track_candidates``: a
+kept candidate does; ``track_lifted``: a candidate the decision lifted to 3D does;
+:func:`egoloc.diagnostics.track_recall`), which tells a detector that never proposed the object
+from a head that ranked it low and from a decision that passed it over.
 
     python benchmarks/vq3d.py --seed 0 --json vq3d.json [--depth-weights FILE]
 
@@ -183,7 +184,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"VQ3D on a synthetic world (seed {args.seed}, {len(dataset.vq3d.queries)} queries)")
     print(
         f"{'config':<10}{'Succ %':>9}{'Succ* %':>9}{'L2 m':>8}{'med':>7}{'>1m':>5}{'Angle':>8}"
-        f"{'QwP %':>8}  moved: Succ, L2, med, on track (kept / lifted)   classes"
+        f"{'QwP %':>8}  moved: Succ, L2, med, on track (proposed / kept / lifted)   classes"
     )
     for name, m in rows:
 
@@ -197,7 +198,8 @@ def main(argv: list[str] | None = None) -> int:
             f"{f(m.get('median_l2'), 3):>7}{m.get('over_1m', '-'):>5}"
             f"{f(m['angle'], 3):>8}{f(m['qwp']):>8}  {mv.get('queries', 0)} q: "
             f"{f(mv.get('succ'))}, {f(mv.get('mean_l2'), 3)}, {f(mv.get('median_l2'), 3)}, "
-            f"{f(mv.get('track_candidates'))} / {f(mv.get('track_lifted'))}   {classes}"
+            f"{f(mv.get('track_proposed'))} / {f(mv.get('track_candidates'))} / "
+            f"{f(mv.get('track_lifted'))}   {classes}"
         )
     print("seconds per clip: " + ", ".join(f"{k} {v:.1f}" for k, v in out["s_per_clip"].items()))
     write_json(args.json, out)

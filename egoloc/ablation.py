@@ -202,6 +202,7 @@ def run_figures(dataset: Dataset, results: list[ClipResult]) -> dict[str, Any]:
     summary = l2_summary(per_query)
     metrics["median_l2"] = summary["median_l2"]
     metrics["over_1m"] = summary["over_1m"]
+    metrics["track_proposed"] = summary["track_proposed"]
     metrics["track_candidates"] = summary["track_candidates"]
     metrics["track_lifted"] = summary["track_lifted"]
     metrics["classes"] = counts["all"]

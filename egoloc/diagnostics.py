@@ -13,11 +13,13 @@ Each VQ3D query of a run falls in one class:
 Queries are also split into ``moved`` (their object was carried during the clip) and
 ``unmoved`` by the truth's ``moved`` flag, so a run's figures can be read for both.
 
-A wrong object is chosen either because the detector never offered the queried one or because
-the decision passed it over. :func:`track_recall` tells them apart: over the frames of the
-query's true response track (its last sighting before the query frame), how often one of the
-query's kept candidates covers the true box (IoU >= 0.5), and how often one of the candidates
-the clip-level decision lifted to 3D does.
+A wrong object is chosen because the detector never proposed the queried one, because the head
+ranked it below the kept candidates, or because the decision passed it over.
+:func:`track_recall` tells them apart: over the frames of the query's true response track (its
+last sighting before the query frame), how often one of the frame's proposals covers the true
+box (IoU >= 0.5; where the run kept them, ``ScoringConfig.proposals``), how often one of the
+query's kept candidates does, and how often one of the candidates the clip-level decision
+lifted to 3D does.
 """
 
 from __future__ import annotations
@@ -55,17 +57,21 @@ def _covers(boxes: np.ndarray, truth: np.ndarray) -> bool:
 def track_recall(
     track: Sequence[FrameBox], response: QueryResponse, lifted: LiftedCandidates | None = None
 ) -> dict[str, Any] | None:
-    """How often the queried object was among the candidates on its true response track.
+    """How often the queried object was proposed, and among the candidates, on its true
+    response track.
 
     Args:
         track: the query's true response track (boxes in original pixels).
-        response: the query's scored signal with its kept candidates.
+        response: the query's scored signal with its kept candidates (and the frames'
+            proposals, where the run kept them).
         lifted: the candidates the clip-level decision lifted to 3D (``None``: no decision).
 
     Returns:
-        ``{"frames": T, "candidates": c, "lifted": l}``: of the ``T`` track frames that were
-        searched, the fraction where a kept candidate covers the true box, and where a lifted
-        one does (``None`` without ``lifted``); ``None`` when no track frame was searched.
+        ``{"frames": T, "proposed": p, "candidates": c, "lifted": l}``: of the ``T`` track
+        frames that were searched, the fraction where one of the frame's proposals covers the
+        true box (``None`` without ``response.proposals``; with the crop view, the proposals
+        it embedded), where a kept candidate does, and where a lifted one does (``None``
+        without ``lifted``); ``None`` when no track frame was searched.
     """
     boxes, _ = response.candidates()
     rows = {int(f): j for j, f in enumerate(response.frames.tolist())}
@@ -73,6 +79,12 @@ def track_recall(
     if not seen:
         return None
     candidates = [_covers(boxes[j].astype(np.float64), b.xyxy) for j, b in seen]
+    props = response.proposals
+    proposed = (
+        None
+        if props is None
+        else [_covers(props.boxes[j].astype(np.float64), b.xyxy) for j, b in seen]
+    )
     hits = (
         None
         if lifted is None
@@ -80,6 +92,7 @@ def track_recall(
     )
     return {
         "frames": len(seen),
+        "proposed": None if proposed is None else float(np.mean(proposed)),
         "candidates": float(np.mean(candidates)),
         "lifted": None if hits is None else float(np.mean(hits)),
     }
@@ -185,18 +198,19 @@ def class_counts(per_query: dict[QueryKey, dict[str, Any]]) -> dict[str, dict[st
 def l2_summary(per_query: dict[QueryKey, dict[str, Any]], moved: bool | None = None) -> dict:
     """A group's figures (``moved`` True or False; ``None``: all queries): how many, Succ (%),
     mean and median L2 (m), how many answers are over 1 m away, and the mean
-    :func:`track_recall` fractions over the queries that have them (``track_candidates``,
-    ``track_lifted``; ``None`` when none has)."""
+    :func:`track_recall` fractions over the queries that have them (``track_proposed``,
+    ``track_candidates``, ``track_lifted``; ``None`` when none has)."""
     group = [v for v in per_query.values() if moved is None or v["moved"] == moved]
     l2 = [v["l2"] for v in group if v["l2"] is not None]
 
     def track_mean(name: str) -> float | None:
         values = [
-            v["track"][name] for v in group if v.get("track") and v["track"][name] is not None
+            v["track"][name] for v in group if v.get("track") and v["track"].get(name) is not None
         ]
         return float(np.mean(values)) if values else None
 
     return {
+        "track_proposed": track_mean("proposed"),
         "track_candidates": track_mean("candidates"),
         "track_lifted": track_mean("lifted"),
         "queries": len(group),

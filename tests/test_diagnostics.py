@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from egoloc.data.ego4d.records import FrameBox, QueryKey
 from egoloc.diagnostics import l2_summary, track_recall
-from egoloc.retrieval.result import QueryResponse
+from egoloc.retrieval.result import ClipProposals, QueryResponse
 from egoloc.stages.consensus import LiftedCandidates
 
 TRUE = np.array([20.0, 20.0, 40.0, 40.0])
@@ -60,7 +62,24 @@ def _lifted(frames: list[int], boxes: list[np.ndarray]) -> LiftedCandidates:
 def test_track_recall_counts_the_searched_track_frames_a_candidate_covers():
     # frame 13 is on the track but was not searched: it does not count
     out = track_recall(_track(10, 11, 12, 13), _response())
-    assert out == {"frames": 3, "candidates": 2 / 3, "lifted": None}
+    assert out == {"frames": 3, "proposed": None, "candidates": 2 / 3, "lifted": None}
+
+
+def test_track_recall_counts_the_frames_whose_proposals_hold_the_object():
+    # each frame's proposals hold its kept candidates; frame 11 also proposed the true box, which
+    # the head ranked below its kept one: proposed, not a candidate. NaN rows cover nothing.
+    def with_proposals(frame_11: list[list[float]]) -> QueryResponse:
+        props = np.full((3, 3, 4), np.nan, dtype=np.float32)
+        props[0, :2] = [[60.0, 60.0, 80.0, 80.0], TRUE]
+        props[1, : len(frame_11)] = frame_11
+        props[2, 0] = [20.0, 20.0, 40.0, 30.0]
+        proposals = ClipProposals(props, np.ones((3, 3)), np.zeros((3, 3, 2), np.float16))
+        return dataclasses.replace(_response(), proposals=proposals)
+
+    out = track_recall(_track(10, 11, 12), with_proposals([[30.0, 20.0, 50.0, 40.0], TRUE]))
+    assert out is not None and out["proposed"] == 1.0 and out["candidates"] == 2 / 3
+    out = track_recall(_track(10, 11, 12), with_proposals([[30.0, 20.0, 50.0, 40.0]]))
+    assert out is not None and out["proposed"] == 2 / 3
 
 
 def test_track_recall_of_the_lifted_candidates_looks_at_each_frame_apart():
@@ -86,18 +105,20 @@ def test_the_summary_averages_the_track_recall_of_the_queries_that_have_it():
             "moved": True,
             "l2": 0.1,
             "success": True,
-            "track": {"candidates": 0.5, "lifted": 0.25},
+            "track": {"proposed": 1.0, "candidates": 0.5, "lifted": 0.25},
         },
         QueryKey("c", 0, "2"): {
             "moved": True,
             "l2": 2.0,
             "success": False,
-            "track": {"candidates": 1.0, "lifted": None},
+            "track": {"proposed": None, "candidates": 1.0, "lifted": None},
         },
         QueryKey("c", 0, "3"): {"moved": False, "l2": None, "success": False, "track": None},
     }
     moved = l2_summary(per_query, True)
+    assert moved["track_proposed"] == 1.0  # only the query that kept its proposals
     assert moved["track_candidates"] == 0.75
     assert moved["track_lifted"] == 0.25
     unmoved = l2_summary(per_query, False)
     assert unmoved["track_candidates"] is None and unmoved["track_lifted"] is None
+    assert unmoved["track_proposed"] is None
