@@ -205,7 +205,7 @@ def l2_summary(per_query: dict[QueryKey, dict[str, Any]], moved: bool | None = N
 
     def track_mean(name: str) -> float | None:
         values = [
-            v["track"][name] for v in group if v.get("track") and v["track"].get(name) is not None
+            v["track"][name] for v in group if v.get("track") and v["track"][name] is not None
         ]
         return float(np.mean(values)) if values else None
 
