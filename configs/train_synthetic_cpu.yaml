@@ -15,13 +15,20 @@ trainer:
       save_dir: runs
       name: synthetic_cpu
   callbacks:
+    # the best validation top-1, the one to export
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
       init_args:
         monitor: val/top1_accuracy
         mode: max
-        save_last: true
         filename: "step{step}-top1{val/top1_accuracy:.3f}"
         auto_insert_metric_name: false
+    # last.ckpt, the latest step, that --ckpt_path last.ckpt resumes from: a monitored
+    # checkpoint's save_last is written only when the monitor improves (Lightning 2.6)
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args:
+        save_top_k: 0
+        save_last: true
+        every_n_train_steps: 50
     - class_path: lightning.pytorch.callbacks.LearningRateMonitor
       init_args:
         logging_interval: step

@@ -164,6 +164,37 @@ def test_fit_resume_validate_export_load_finetune(tiny_world, tiny_configs, tmp_
     torch.testing.assert_close(tuned.head.state_dict(), exported.head.state_dict())
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["train_synthetic_cpu.yaml", "train_ego4d_paper.yaml"])
+def test_the_shipped_configs_resume_from_the_latest_step(tiny_world, tiny_configs, tmp_path, name):
+    """``--ckpt_path last.ckpt`` (the README's resume) must continue from the latest step even
+    when validation stops improving after the first check: a learning rate of 1e-12 keeps
+    val/top1_accuracy where it was, so a last.ckpt written only on improvement stays at step 2."""
+    shipped = yaml.safe_load((REPO / "configs" / name).read_text())["trainer"]["callbacks"]
+    callbacks = []
+    for cb in shipped:
+        if cb["class_path"].endswith("ModelCheckpoint"):
+            args = dict(cb["init_args"], dirpath=str(tmp_path / "ckpt"))
+            if "every_n_train_steps" in args:
+                args["every_n_train_steps"] = 2
+            callbacks.append({**cb, "init_args": args})
+    assert any(cb["init_args"].get("save_last") for cb in callbacks)
+    cfg = write_config(
+        tmp_path,
+        tiny_world,
+        *tiny_configs,
+        max_steps=4,
+        val_check_interval=2,
+        limit_val_batches=1,
+        num_sanity_val_steps=0,
+        enable_progress_bar=False,
+        callbacks=callbacks,
+    )
+    train_main()(["fit", "--config", str(cfg), "--model.optim.lr", "1e-12"])
+    last = torch.load(tmp_path / "ckpt" / "last.ckpt", weights_only=True)
+    assert last["global_step"] == 4
+
+
 def test_optim_schedule():
     o = OptimConfig(lr=0.02, warmup_steps=4, milestones=(10, 20), gamma=0.1)
     assert [o.factor(s) for s in (0, 3, 9)] == [0.25, 1.0, 1.0]
