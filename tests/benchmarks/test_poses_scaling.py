@@ -283,6 +283,16 @@ def test_a_stopped_peer_is_continued_from_its_mappers_snapshot(tmp_path, fake_pe
     assert log.count("--input_path") == 2  # the command line (#) and the fake's echo of it
 
 
+@pytest.fixture
+def ctrl_c():
+    """Python's Ctrl-C handler while the test runs: a shell that starts pytest in the background
+    without job control (``nohup pytest &`` in a script) leaves SIGINT ignored, and then the
+    interrupt never reaches the run."""
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, previous)
+
+
 def _interrupt_when(ready):
     """A thread that sends this process SIGINT (a Ctrl-C) once ``ready()`` holds."""
 
@@ -297,7 +307,7 @@ def _interrupt_when(ready):
     return thread
 
 
-def test_an_interrupted_peer_records_where_it_stopped_and_is_continued(tmp_path, fake_peer):
+def test_an_interrupted_peer_records_where_it_stopped_and_is_continued(tmp_path, fake_peer, ctrl_c):
     argv, out = fake_peer
     snapshots = tmp_path / "work" / "peer-30" / "snapshots"
     args = bench.parse_args([*argv, "--one", "peer", "--length", "30", "--out", str(out)])
