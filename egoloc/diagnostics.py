@@ -25,7 +25,7 @@ lifted to 3D does.
 from __future__ import annotations
 
 from collections import Counter
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -47,6 +47,7 @@ TRACK_IOU = 0.5
 def _covers(boxes: np.ndarray, truth: np.ndarray) -> bool:
     """Whether one of ``boxes (N, 4)`` (NaN rows: none) has IoU >= :data:`TRACK_IOU` with
     ``truth (4,)``."""
+    boxes = np.asarray(boxes, dtype=np.float64)
     boxes = boxes[np.isfinite(boxes).all(1)]
     if boxes.shape[0] == 0:
         return False
@@ -78,23 +79,22 @@ def track_recall(
     seen = [(rows[b.frame_number], b) for b in track if b.frame_number in rows]
     if not seen:
         return None
-    candidates = [_covers(boxes[j].astype(np.float64), b.xyxy) for j, b in seen]
+
+    def share(boxes_of: Callable[[int, FrameBox], np.ndarray]) -> float:
+        """The fraction of the searched track frames ``(row j, true box b)`` where one of
+        ``boxes_of(j, b)`` covers the true box."""
+        return float(np.mean([_covers(boxes_of(j, b), b.xyxy) for j, b in seen]))
+
     props = response.proposals
-    proposed = (
-        None
-        if props is None
-        else [_covers(props.boxes[j].astype(np.float64), b.xyxy) for j, b in seen]
-    )
-    hits = (
-        None
-        if lifted is None
-        else [_covers(lifted.boxes[lifted.frames == b.frame_number], b.xyxy) for _, b in seen]
-    )
     return {
         "frames": len(seen),
-        "proposed": None if proposed is None else float(np.mean(proposed)),
-        "candidates": float(np.mean(candidates)),
-        "lifted": None if hits is None else float(np.mean(hits)),
+        "proposed": None if props is None else share(lambda j, _: props.boxes[j]),
+        "candidates": share(lambda j, _: boxes[j]),
+        "lifted": (
+            None
+            if lifted is None
+            else share(lambda _, b: lifted.boxes[lifted.frames == b.frame_number])
+        ),
     }
 
 
