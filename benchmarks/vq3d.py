@@ -22,7 +22,10 @@ others (``unmoved``), and how often the object was on offer on its true response
 (``track_proposed``: one of the frame's proposals covers the true box; ``track_candidates``: a
 kept candidate does; ``track_lifted``: a candidate the decision lifted to 3D does;
 :func:`egoloc.diagnostics.track_recall`), which tells a detector that never proposed the object
-from a head that ranked it low and from a decision that passed it over.
+from a head that ranked it low and from a decision that passed it over; and per decision rule
+(``rules``: the crop's cluster, the crop's place, the most recent supported place,
+:data:`egoloc.stages.consensus.Rule`; ``none``: no rule answered) how many queries it answered
+and how many of those are right, printed for the default row.
 
     python benchmarks/vq3d.py --seed 0 --json vq3d.json [--depth-weights FILE]
 
@@ -200,6 +203,12 @@ def main(argv: list[str] | None = None) -> int:
             f"{f(mv.get('succ'))}, {f(mv.get('mean_l2'), 3)}, {f(mv.get('median_l2'), 3)}, "
             f"{f(mv.get('track_proposed'))} / {f(mv.get('track_candidates'))} / "
             f"{f(mv.get('track_lifted'))}   {classes}"
+        )
+    for group in ("moved", "unmoved"):
+        rules = out["default"].get(group, {}).get("rules", {})
+        print(
+            f"default, {group} queries by decision rule (ok / answered): "
+            + ", ".join(f"{r} {c['ok']} / {c['queries']}" for r, c in rules.items())
         )
     print("seconds per clip: " + ", ".join(f"{k} {v:.1f}" for k, v in out["s_per_clip"].items()))
     write_json(args.json, out)

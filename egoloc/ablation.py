@@ -190,15 +190,16 @@ def run_ablations(
 
 def run_figures(dataset: Dataset, results: list[ClipResult]) -> dict[str, Any]:
     """The official metrics of a run; with the synthetic truth also the median L2, the
-    answers over 1 m, the failure classes and how often the object was among the candidates
-    on its true track (:mod:`egoloc.diagnostics`), all queries and moved/unmoved apart."""
+    answers over 1 m, the failure classes, how often the object was among the candidates on
+    its true track and which decision rule answered (:mod:`egoloc.diagnostics`), all queries
+    and moved/unmoved apart."""
     if dataset.manifest is None or dataset.manifest.ground_truth is None:
         return dict(evaluate(dataset.vq3d, predictions_for(dataset, results)).metrics)
-    from egoloc.diagnostics import class_counts, classify, l2_summary
+    from egoloc.diagnostics import class_counts, classify, l2_summary, rule_counts
 
     evaluation, per_query = classify(dataset, results)
     metrics: dict[str, Any] = dict(evaluation.metrics)
-    counts = class_counts(per_query)
+    counts, rules = class_counts(per_query), rule_counts(per_query)
     summary = l2_summary(per_query)
     metrics["median_l2"] = summary["median_l2"]
     metrics["over_1m"] = summary["over_1m"]
@@ -206,8 +207,13 @@ def run_figures(dataset: Dataset, results: list[ClipResult]) -> dict[str, Any]:
     metrics["track_candidates"] = summary["track_candidates"]
     metrics["track_lifted"] = summary["track_lifted"]
     metrics["classes"] = counts["all"]
-    metrics["moved"] = {**l2_summary(per_query, True), "classes": counts["moved"]}
-    metrics["unmoved"] = {**l2_summary(per_query, False), "classes": counts["unmoved"]}
+    metrics["rules"] = rules["all"]
+    for group, moved in (("moved", True), ("unmoved", False)):
+        metrics[group] = {
+            **l2_summary(per_query, moved),
+            "classes": counts[group],
+            "rules": rules[group],
+        }
     return metrics
 
 

@@ -19,7 +19,10 @@ ranked it below the kept candidates, or because the decision passed it over.
 last sighting before the query frame), how often one of the frame's proposals covers the true
 box (IoU >= 0.5; where the run kept them, ``ScoringConfig.proposals``), how often one of the
 query's kept candidates does, and how often one of the candidates the clip-level decision
-lifted to 3D does.
+lifted to 3D does. :func:`rule_counts` tells which rule of the decision gave each answer
+(:data:`egoloc.stages.consensus.Rule`) and how many of those answers are right: the rules that
+lean on the visual crop's place answer an object carried after the query frame with the place
+it was put at later.
 """
 
 from __future__ import annotations
@@ -37,9 +40,11 @@ from egoloc.data.synthetic.truth import load_clip_truth, query_moved
 from egoloc.evaluation import EvalResult, evaluate, success_threshold
 from egoloc.pipeline import ClipResult, Dataset, predictions_for
 from egoloc.retrieval.result import QueryResponse
-from egoloc.stages.consensus import LiftedCandidates
+from egoloc.stages.consensus import RULES, LiftedCandidates
 
 CLASSES = ("ok", "wrong_object", "off", "no_depth", "no_pose", "not_found")
+NO_RULE = "none"
+"""The rule of a query no clip-level rule answered: a per-frame selection, or no answer."""
 TRACK_IOU = 0.5
 """The IoU with the true box at which a candidate box covers the object (:func:`track_recall`)."""
 
@@ -118,8 +123,9 @@ def classify(
 
     Returns:
         ``(metrics, per_query)``: the official evaluation, and per VQ3D key its ``class``,
-        ``moved`` flag, ``l2``, ``success`` and ``track`` (:func:`track_recall`, ``None``
-        without a response or a searched track frame).
+        ``moved`` flag, ``l2``, ``success``, ``track`` (:func:`track_recall`, ``None``
+        without a response or a searched track frame) and ``rule`` (the decision's
+        :data:`~egoloc.stages.consensus.Rule`, or :data:`NO_RULE`).
     """
     manifest = dataset.manifest
     if manifest is None or manifest.ground_truth is None:
@@ -177,22 +183,45 @@ def classify(
             "l2": row.l2,
             "success": row.success,
             "track": track,
+            "rule": decision.rule if decision is not None and decision.rule else NO_RULE,
         }
     return evaluation, out
 
 
-def class_counts(per_query: dict[QueryKey, dict[str, Any]]) -> dict[str, dict[str, int]]:
-    """Per group (``all``, ``moved``, ``unmoved``), the number of queries in each class."""
-    groups = {
+def _groups(per_query: dict[QueryKey, dict[str, Any]]) -> dict[str, list[dict[str, Any]]]:
+    """The queries of each group: ``all``, ``moved`` and ``unmoved``."""
+    return {
         "all": list(per_query.values()),
         "moved": [v for v in per_query.values() if v["moved"]],
         "unmoved": [v for v in per_query.values() if not v["moved"]],
     }
+
+
+def class_counts(per_query: dict[QueryKey, dict[str, Any]]) -> dict[str, dict[str, int]]:
+    """Per group (``all``, ``moved``, ``unmoved``), the number of queries in each class."""
     out = {}
-    for name, values in groups.items():
+    for name, values in _groups(per_query).items():
         counts = Counter(v["class"] for v in values)
         out[name] = {c: counts.get(c, 0) for c in CLASSES}
     return out
+
+
+def rule_counts(
+    per_query: dict[QueryKey, dict[str, Any]],
+) -> dict[str, dict[str, dict[str, int]]]:
+    """Per group (``all``, ``moved``, ``unmoved``) and per rule (each
+    :data:`~egoloc.stages.consensus.RULES`, then :data:`NO_RULE`), how many queries it
+    answered (``queries``) and how many of them are ``ok``."""
+    return {
+        name: {
+            rule: {
+                "queries": sum(v["rule"] == rule for v in values),
+                "ok": sum(v["rule"] == rule and v["class"] == "ok" for v in values),
+            }
+            for rule in (*RULES, NO_RULE)
+        }
+        for name, values in _groups(per_query).items()
+    }
 
 
 def l2_summary(per_query: dict[QueryKey, dict[str, Any]], moved: bool | None = None) -> dict:

@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 
 from egoloc.data.ego4d.records import FrameBox, QueryKey
-from egoloc.diagnostics import l2_summary, track_recall
+from egoloc.diagnostics import NO_RULE, l2_summary, rule_counts, track_recall
 from egoloc.retrieval.result import ClipProposals, QueryResponse
 from egoloc.stages.consensus import LiftedCandidates
 
@@ -122,3 +122,28 @@ def test_the_summary_averages_the_track_recall_of_the_queries_that_have_it():
     unmoved = l2_summary(per_query, False)
     assert unmoved["track_candidates"] is None and unmoved["track_lifted"] is None
     assert unmoved["track_proposed"] is None
+
+
+def test_rule_counts_tell_the_answers_of_each_decision_rule_apart():
+    def query(moved: bool, rule: str, cls: str) -> dict:
+        return {"moved": moved, "rule": rule, "class": cls}
+
+    per_query = {
+        QueryKey("c", 0, "1"): query(True, "crop_place", "wrong_object"),
+        QueryKey("c", 0, "2"): query(True, "crop_cluster", "wrong_object"),
+        QueryKey("c", 0, "3"): query(True, "recent", "ok"),
+        QueryKey("c", 1, "1"): query(False, "crop_cluster", "ok"),
+        QueryKey("c", 1, "2"): query(False, "crop_cluster", "off"),
+        QueryKey("c", 1, "3"): query(False, NO_RULE, "not_found"),
+    }
+    counts = rule_counts(per_query)
+    assert counts["moved"] == {
+        "crop_cluster": {"queries": 1, "ok": 0},
+        "crop_place": {"queries": 1, "ok": 0},
+        "recent": {"queries": 1, "ok": 1},
+        NO_RULE: {"queries": 0, "ok": 0},
+    }
+    assert counts["unmoved"]["crop_cluster"] == {"queries": 2, "ok": 1}
+    assert counts["unmoved"][NO_RULE] == {"queries": 1, "ok": 0}
+    assert counts["all"]["crop_cluster"] == {"queries": 3, "ok": 1}
+    assert sum(c["queries"] for c in counts["all"].values()) == len(per_query)

@@ -43,7 +43,7 @@ import functools
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -68,6 +68,16 @@ log = logging.getLogger("egoloc.consensus")
 
 BoxScorer = Callable[[list[int], list[np.ndarray]], list[float]]
 """``score_boxes(frames, boxes) -> scores``: the head's similarity of one box per frame."""
+
+Rule = Literal["crop_cluster", "crop_place", "recent"]
+"""Which rule of the decision gave its answer: ``crop_cluster``, the supported hypothesis
+nearest the lifted visual crop (within ``crop_radius``); ``crop_place``, the crop's place
+itself, seen in the searched frames before the query frame (by its colours or re-detection)
+with no cluster there; ``recent``, the most recent of the well-supported hypotheses
+(:func:`egoloc.geometry.consensus.choose_hypothesis`), the only rule without a crop frame.
+An object carried after the query frame makes the first two answer with the place it was put
+at later, so :mod:`egoloc.diagnostics` counts each rule's answers apart."""
+RULES: tuple[Rule, ...] = ("crop_cluster", "crop_place", "recent")
 
 
 @dataclass(frozen=True)
@@ -113,6 +123,8 @@ class ClipDecision:
         reason: why no hypothesis was chosen, else ``None``.
         expansion: with query expansion, the frames of the views used (``views``) and how
             many look-alikes elsewhere were refused (``refused``); else ``None``.
+        rule: the :data:`Rule` that chose the answer (that of the second pass with
+            expansion); ``None`` when none was chosen.
     """
 
     response: QueryResponse
@@ -122,11 +134,13 @@ class ClipDecision:
     lifted: LiftedCandidates
     reason: str | None = None
     expansion: dict[str, Any] | None = None
+    rule: Rule | None = None
 
     def summary(self) -> dict[str, Any]:
         """JSON-ready figures: the clusters (for the report's map) and the counts."""
         return {
             "chosen": self.chosen,
+            "rule": self.rule,
             "reason": self.reason,
             "anchor": None if self.anchor is None else [float(x) for x in self.anchor],
             "candidates": self.lifted.considered,
@@ -547,7 +561,7 @@ def _at_crop_place(
     out = dataclasses.replace(
         response, selected=selected, strategy="consensus", place=tuple(hypothesis.centre)
     )
-    return ClipDecision(out, [*hyps, hypothesis], len(hyps), anchor, lifted)
+    return ClipDecision(out, [*hyps, hypothesis], len(hyps), anchor, lifted, rule="crop_place")
 
 
 def decide(
@@ -697,8 +711,10 @@ def _decide_once(
         confirmed = _crop_place_seen(response, lifted_crop, poses, config, score_boxes)
         if confirmed is not None:
             return _at_crop_place(response, confirmed, hyps, anchor, lifted, config)
+    rule: Rule = "crop_cluster"
     if chosen is None:
         chosen = choose_hypothesis(_not_emptied(candidates, response, poses, config), config)
+        rule = "recent"
 
     def empty(reason: str) -> ClipDecision:
         _, scores = response.candidates()
@@ -743,4 +759,4 @@ def _decide_once(
         chosen.frames.size,
         len(selected),
     )
-    return ClipDecision(out, hyps, index, anchor, lifted)
+    return ClipDecision(out, hyps, index, anchor, lifted, rule=rule)

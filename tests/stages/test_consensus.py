@@ -87,6 +87,7 @@ def test_a_supported_place_beats_a_single_high_scoring_outlier():
     assert [s.frame for s in decision.response.selected] == list(range(6))
     assert decision.response.strategy == "consensus"
     assert decision.hypotheses[decision.chosen].support == pytest.approx(2.4, abs=1e-5)
+    assert decision.rule == "recent" and decision.summary()["rule"] == "recent"  # no crop
     # with the views back-projected (place: fallback) the localisation stage fuses them; its
     # own SfM depth has no point here, so it triangulates their box centres, or (with that
     # off) says there is no depth; by default the decided place is the answer
@@ -112,9 +113,11 @@ def test_the_crop_place_recognises_the_object_among_two_supported_places():
     depth = PointDepth(poses)
     late = decide(response, poses, depth, ConsensusConfig())
     assert [s.frame for s in late.response.selected] == [6, 7, 8, 9]
+    assert late.rule == "recent"
     crop = (FRAMES - 1, _box(poses, FRAMES - 1, OBJECT))  # the crop's frame, after the query
     chosen = decide(response, poses, depth, ConsensusConfig(), crop=crop)
     assert [s.frame for s in chosen.response.selected] == [0, 1, 2, 3]
+    assert chosen.rule == "crop_cluster"
     np.testing.assert_allclose(chosen.anchor, OBJECT, atol=1e-6)
     # the crop alone never answers: with no sighting near it, the consensus decides
     away = decide(response, poses, PointDepth(poses, (DECOY,)), ConsensusConfig(), crop=crop)
@@ -131,6 +134,7 @@ def test_no_pose_no_depth_and_no_support_give_no_answer_with_the_reason():
     unposed = ClipPoses.unposed(np.arange(FRAMES), CAM)
     d = decide(_response(poses, sightings), unposed, PointDepth(poses), ConsensusConfig())
     assert d.response.selected == [] and d.chosen is None and "no pose" in d.reason
+    assert d.rule is None  # nothing chosen, no rule answered
     assert d.lifted.no_pose == 5
     no_tri = ConsensusConfig(triangulate=False)
     d = decide(_response(poses, sightings), poses, PointDepth(poses, ()), no_tri)
@@ -235,9 +239,11 @@ def test_redetection_confirms_the_crop_place_only_where_the_head_saw_the_object_
     seen = decide(response, poses, PointDepth(poses), conf, crop=crop, score_boxes=head({4, 5, 6}))
     assert [s.frame for s in seen.response.selected] == [4, 5, 6]
     assert np.linalg.norm(seen.hypotheses[seen.chosen].centre - OBJECT) < 1e-6
+    assert seen.rule == "crop_place"
     # moved after the query frame: the head never saw it at the crop's place before
     moved = decide(response, poses, PointDepth(poses), conf, crop=crop, score_boxes=head(set()))
     assert [s.frame for s in moved.response.selected] == list(range(8))  # the decoy's place
+    assert moved.rule == "recent"
 
 
 def test_query_expansion_refuses_a_look_alike_that_disagrees_in_3d():
@@ -352,6 +358,7 @@ def test_the_crop_place_is_checked_in_colour_before_the_query_frame():
     there = decide(response, poses, depth, conf, crop=crop, agreement=_colours(poses, range(12)))
     assert [s.frame for s in there.response.selected] == list(range(11))
     np.testing.assert_allclose(there.response.place, OBJECT, atol=1e-6)
+    assert there.rule == "crop_place"
     box, true = np.array(there.response.selected[4].box), _box(poses, 4, OBJECT)
     np.testing.assert_allclose(box[:2] + box[2:], true[:2] + true[2:], atol=1e-6)  # centred
     # put there after the query frame: only the crop's frame shows it; the decoy is chosen
@@ -366,8 +373,9 @@ def test_the_crop_place_is_checked_in_colour_before_the_query_frame():
         agreement=moved,
     )  # fmt: skip
     assert [s.frame for s in unchecked.response.selected] == [8, 9, 10]  # the crop's place
+    assert unchecked.rule == "crop_cluster"
     d = decide(other, poses, depth, conf, crop=crop, agreement=moved)
-    assert [s.frame for s in d.response.selected] == list(range(8))
+    assert [s.frame for s in d.response.selected] == list(range(8)) and d.rule == "recent"
     # a crop frame without a pose: no crop place, nothing is checked
     short = ClipPoses.unposed(np.arange(FRAMES), CAM)
     short.T_world_cam[:] = poses.T_world_cam
