@@ -25,7 +25,9 @@ kept candidate does; ``track_lifted``: a candidate the decision lifted to 3D doe
 from a head that ranked it low and from a decision that passed it over; and per decision rule
 (``rules``: the crop's cluster, the crop's place, the most recent supported place,
 :data:`egoloc.stages.consensus.Rule`; ``none``: no rule answered) how many queries it answered
-and how many of those are right, printed for the default row.
+and how many of those are right, and which kind of place the wrong-object answers are nearest
+(``wrong_places``: a place the object left earlier, one it was carried to later, another
+object; :data:`egoloc.diagnostics.WRONG_PLACES`), both printed for the default row.
 
     python benchmarks/vq3d.py --seed 0 --json vq3d.json [--depth-weights FILE]
 
@@ -205,10 +207,12 @@ def main(argv: list[str] | None = None) -> int:
             f"{f(mv.get('track_lifted'))}   {classes}"
         )
     for group in ("moved", "unmoved"):
-        rules = out["default"].get(group, {}).get("rules", {})
+        figures = out["default"][group]
         print(
             f"default, {group} queries by decision rule (ok / answered): "
-            + ", ".join(f"{r} {c['ok']} / {c['queries']}" for r, c in rules.items())
+            + ", ".join(f"{r} {c['ok']} / {c['queries']}" for r, c in figures["rules"].items())
+            + "; wrong objects nearest: "
+            + ", ".join(f"{k} {n}" for k, n in figures["wrong_places"].items())
         )
     print("seconds per clip: " + ", ".join(f"{k} {v:.1f}" for k, v in out["s_per_clip"].items()))
     write_json(args.json, out)

@@ -195,11 +195,18 @@ def run_figures(dataset: Dataset, results: list[ClipResult]) -> dict[str, Any]:
     and moved/unmoved apart."""
     if dataset.manifest is None or dataset.manifest.ground_truth is None:
         return dict(evaluate(dataset.vq3d, predictions_for(dataset, results)).metrics)
-    from egoloc.diagnostics import class_counts, classify, l2_summary, rule_counts
+    from egoloc.diagnostics import (
+        class_counts,
+        classify,
+        l2_summary,
+        rule_counts,
+        wrong_place_counts,
+    )
 
     evaluation, per_query = classify(dataset, results)
     metrics: dict[str, Any] = dict(evaluation.metrics)
     counts, rules = class_counts(per_query), rule_counts(per_query)
+    wrong = wrong_place_counts(per_query)
     summary = l2_summary(per_query)
     metrics["median_l2"] = summary["median_l2"]
     metrics["over_1m"] = summary["over_1m"]
@@ -208,11 +215,13 @@ def run_figures(dataset: Dataset, results: list[ClipResult]) -> dict[str, Any]:
     metrics["track_lifted"] = summary["track_lifted"]
     metrics["classes"] = counts["all"]
     metrics["rules"] = rules["all"]
+    metrics["wrong_places"] = wrong["all"]
     for group, moved in (("moved", True), ("unmoved", False)):
         metrics[group] = {
             **l2_summary(per_query, moved),
             "classes": counts[group],
             "rules": rules[group],
+            "wrong_places": wrong[group],
         }
     return metrics
 

@@ -4,7 +4,8 @@ Each VQ3D query of a run falls in one class:
 
 * ``ok``: the answer is within the success radius of the official metric;
 * ``wrong_object``: the answer is nearer another object (or another place the queried object
-  rested at during the clip) than the queried object's place at its response track;
+  rested at during the clip) than the queried object's place at its response track; which
+  kind of place it is nearest is counted too (:data:`WRONG_PLACES`);
 * ``off``: nearest the right place, but farther than the success radius;
 * ``no_depth``: no answer, because no selected view had an object depth;
 * ``no_pose``: no answer, because the clip or the views had no pose (or the clip failed);
@@ -29,20 +30,25 @@ from __future__ import annotations
 
 from collections import Counter
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
 from torchvision.ops import box_iou
 
 from egoloc.data.ego4d.records import FrameBox, QueryKey
-from egoloc.data.synthetic.truth import load_clip_truth, query_moved
+from egoloc.data.synthetic.truth import ObjectTruth, load_clip_truth, query_moved, query_object
 from egoloc.evaluation import EvalResult, evaluate, success_threshold
 from egoloc.pipeline import ClipResult, Dataset, predictions_for
 from egoloc.retrieval.result import QueryResponse
 from egoloc.stages.consensus import RULES, LiftedCandidates
 
 CLASSES = ("ok", "wrong_object", "off", "no_depth", "no_pose", "not_found")
+WrongPlace = Literal["earlier_place", "later_place", "other_object"]
+WRONG_PLACES: tuple[WrongPlace, ...] = ("earlier_place", "later_place", "other_object")
+"""Where a wrong-object answer lies: nearest a place the queried object left before its
+response track (``earlier_place``), one it was carried to afterwards (``later_place``: where
+the visual crop shows it), or another object (``other_object``)."""
 NO_RULE = "none"
 """The rule of a query no clip-level rule answered: a per-frame selection, or no answer."""
 TRACK_IOU = 0.5
@@ -103,6 +109,42 @@ def track_recall(
     }
 
 
+def nearest_other_place(
+    answer: np.ndarray,
+    answer_place: np.ndarray,
+    objects: Sequence[ObjectTruth],
+    object_id: int,
+) -> tuple[float, WrongPlace | None]:
+    """The nearest place to an answer other than the queried object's place at its response
+    track, and which kind of place it is (:data:`WRONG_PLACES`).
+
+    Args:
+        answer: ``(3,)`` the answer (scan frame).
+        answer_place: ``(3,)`` the true answer: the queried object's centre at its response
+            track.
+        objects: the clip's objects with their placements (:class:`ObjectTruth`).
+        object_id: the queried object.
+
+    Returns:
+        ``(distance, kind)``; ``(inf, None)`` when there is no other place.
+    """
+    places: list[tuple[np.ndarray, WrongPlace]] = []
+    for o in objects:
+        if o.object_id != object_id:
+            places += [(p.centre, "other_object") for p in o.placements]
+            continue
+        at = next((p for p in o.placements if np.allclose(p.centre, answer_place, atol=1e-6)), None)
+        for p in o.placements:
+            if p is not at:
+                later = at is not None and p.start >= at.stop
+                places.append((p.centre, "later_place" if later else "earlier_place"))
+    if not places:
+        return float(np.inf), None
+    dist = [float(np.linalg.norm(np.asarray(answer) - c)) for c, _ in places]
+    i = int(np.argmin(dist))
+    return dist[i], places[i][1]
+
+
 def _no_answer_class(reason: str | None) -> str:
     text = (reason or "").lower()
     if "depth" in text:
@@ -124,8 +166,10 @@ def classify(
     Returns:
         ``(metrics, per_query)``: the official evaluation, and per VQ3D key its ``class``,
         ``moved`` flag, ``l2``, ``success``, ``track`` (:func:`track_recall`, ``None``
-        without a response or a searched track frame) and ``rule`` (the decision's
-        :data:`~egoloc.stages.consensus.Rule`, or :data:`NO_RULE`).
+        without a response or a searched track frame), ``rule`` (the decision's
+        :data:`~egoloc.stages.consensus.Rule`, or :data:`NO_RULE`) and ``wrong_place`` (for
+        a wrong object, the kind of place it answered, :func:`nearest_other_place`; else
+        ``None``).
     """
     manifest = dataset.manifest
     if manifest is None or manifest.ground_truth is None:
@@ -144,6 +188,7 @@ def classify(
             continue
         moved = query_moved(manifest, q2.key)
         loc = locations.get(q2.key)
+        wrong_place = None
         if loc is None or loc.world is None or row.l2 is None:
             cls = _no_answer_class(None if loc is None else loc.reason)
         else:
@@ -153,18 +198,11 @@ def classify(
             truth = truths[clip]
             target = gt[q3.key]
             assert target.box1 is not None
-            answer_place = target.box1.center_scan
-            places = [
-                p.centre
-                for o in truth.objects
-                for p in o.placements
-                if not np.allclose(p.centre, answer_place, atol=1e-6)
-            ]
-            nearest_other = min(
-                (float(np.linalg.norm(loc.world - c)) for c in places), default=np.inf
+            nearest_other, place = nearest_other_place(
+                loc.world, target.box1.center_scan, truth.objects, query_object(manifest, q2.key)
             )
             if nearest_other < row.l2:
-                cls = "wrong_object"
+                cls, wrong_place = "wrong_object", place
             elif row.l2 > success_threshold(target) or not row.success:
                 cls = "off"
             else:
@@ -184,6 +222,7 @@ def classify(
             "success": row.success,
             "track": track,
             "rule": decision.rule if decision is not None and decision.rule else NO_RULE,
+            "wrong_place": wrong_place,
         }
     return evaluation, out
 
@@ -203,6 +242,16 @@ def class_counts(per_query: dict[QueryKey, dict[str, Any]]) -> dict[str, dict[st
     for name, values in _groups(per_query).items():
         counts = Counter(v["class"] for v in values)
         out[name] = {c: counts.get(c, 0) for c in CLASSES}
+    return out
+
+
+def wrong_place_counts(per_query: dict[QueryKey, dict[str, Any]]) -> dict[str, dict[str, int]]:
+    """Per group (``all``, ``moved``, ``unmoved``), the wrong-object answers nearest each kind
+    of place (:data:`WRONG_PLACES`)."""
+    out: dict[str, dict[str, int]] = {}
+    for name, values in _groups(per_query).items():
+        counts = Counter(v["wrong_place"] for v in values if v["class"] == "wrong_object")
+        out[name] = {k: counts.get(k, 0) for k in WRONG_PLACES}
     return out
 
 

@@ -5,9 +5,19 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+import pytest
 
 from egoloc.data.ego4d.records import FrameBox, QueryKey
-from egoloc.diagnostics import NO_RULE, l2_summary, rule_counts, track_recall
+from egoloc.data.synthetic.moves import Placement
+from egoloc.data.synthetic.truth import ObjectTruth
+from egoloc.diagnostics import (
+    NO_RULE,
+    l2_summary,
+    nearest_other_place,
+    rule_counts,
+    track_recall,
+    wrong_place_counts,
+)
 from egoloc.retrieval.result import ClipProposals, QueryResponse
 from egoloc.stages.consensus import LiftedCandidates
 
@@ -147,3 +157,53 @@ def test_rule_counts_tell_the_answers_of_each_decision_rule_apart():
     assert counts["unmoved"][NO_RULE] == {"queries": 1, "ok": 0}
     assert counts["all"]["crop_cluster"] == {"queries": 3, "ok": 1}
     assert sum(c["queries"] for c in counts["all"].values()) == len(per_query)
+
+
+def _object(object_id: int, *places: tuple[int, int, tuple[float, float, float]]) -> ObjectTruth:
+    placements = tuple(Placement(a, b, np.array(c), 0.0, "table") for a, b, c in places)
+    return ObjectTruth(
+        object_id, f"object {object_id}", placements[0].centre, np.full(3, 0.1), 0.0,
+        False, 0, "table", placements,
+    )  # fmt: skip
+
+
+def test_a_wrong_answer_is_told_by_the_kind_of_place_it_is_nearest():
+    # object 1 rests at x = 0 (frames 0-49), at x = 2 (50-99, its response track: the
+    # answer) and at x = 4 (100-199, where the visual crop shows it); object 2 stands at y = 3
+    objects = [
+        _object(
+            1, (0, 50, (0.0, 0.0, 0.0)), (50, 100, (2.0, 0.0, 0.0)), (100, 200, (4.0, 0.0, 0.0))
+        ),
+        _object(2, (0, 200, (0.0, 3.0, 0.0))),
+    ]
+    answer = np.array([2.0, 0.0, 0.0])
+    assert nearest_other_place(np.array([0.1, 0.0, 0.0]), answer, objects, 1) == (
+        pytest.approx(0.1), "earlier_place",
+    )  # fmt: skip
+    assert nearest_other_place(np.array([3.9, 0.0, 0.0]), answer, objects, 1) == (
+        pytest.approx(0.1), "later_place",
+    )  # fmt: skip
+    d, kind = nearest_other_place(np.array([0.0, 2.5, 0.0]), answer, objects, 1)
+    assert kind == "other_object" and d == pytest.approx(0.5)
+    # asked for object 2, every place of object 1 is another object's
+    assert (
+        nearest_other_place(np.array([3.9, 0.0, 0.0]), np.array([0.0, 3.0, 0.0]), objects, 2)[1]
+        == "other_object"
+    )
+    assert nearest_other_place(answer, answer, objects[:1][:0], 1) == (np.inf, None)
+    per_query = {
+        QueryKey("c", 0, "1"): {
+            "moved": True,
+            "class": "wrong_object",
+            "wrong_place": "later_place",
+        },
+        QueryKey("c", 0, "2"): {"moved": True, "class": "ok", "wrong_place": None},
+        QueryKey("c", 0, "3"): {
+            "moved": False,
+            "class": "wrong_object",
+            "wrong_place": "other_object",
+        },
+    }
+    counts = wrong_place_counts(per_query)
+    assert counts["moved"] == {"earlier_place": 0, "later_place": 1, "other_object": 0}
+    assert counts["all"] == {"earlier_place": 0, "later_place": 1, "other_object": 1}
