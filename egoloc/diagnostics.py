@@ -236,23 +236,27 @@ def _groups(per_query: dict[QueryKey, dict[str, Any]]) -> dict[str, list[dict[st
     }
 
 
+def _counts(
+    per_query: dict[QueryKey, dict[str, Any]], field: str, names: Sequence[str]
+) -> dict[str, dict[str, int]]:
+    """Per group (:func:`_groups`), how many queries have each of ``names`` as ``field``."""
+    out = {}
+    for group, values in _groups(per_query).items():
+        counts = Counter(v[field] for v in values)
+        out[group] = {name: counts.get(name, 0) for name in names}
+    return out
+
+
 def class_counts(per_query: dict[QueryKey, dict[str, Any]]) -> dict[str, dict[str, int]]:
     """Per group (``all``, ``moved``, ``unmoved``), the number of queries in each class."""
-    out = {}
-    for name, values in _groups(per_query).items():
-        counts = Counter(v["class"] for v in values)
-        out[name] = {c: counts.get(c, 0) for c in CLASSES}
-    return out
+    return _counts(per_query, "class", CLASSES)
 
 
 def wrong_place_counts(per_query: dict[QueryKey, dict[str, Any]]) -> dict[str, dict[str, int]]:
     """Per group (``all``, ``moved``, ``unmoved``), the wrong-object answers nearest each kind
-    of place (:data:`WRONG_PLACES`)."""
-    out: dict[str, dict[str, int]] = {}
-    for name, values in _groups(per_query).items():
-        counts = Counter(v["wrong_place"] for v in values if v["class"] == "wrong_object")
-        out[name] = {k: counts.get(k, 0) for k in WRONG_PLACES}
-    return out
+    of place (:data:`WRONG_PLACES`; a query's ``wrong_place`` is ``None`` unless its class is
+    ``wrong_object``)."""
+    return _counts(per_query, "wrong_place", WRONG_PLACES)
 
 
 def rule_counts(

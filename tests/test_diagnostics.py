@@ -190,7 +190,7 @@ def test_a_wrong_answer_is_told_by_the_kind_of_place_it_is_nearest():
         nearest_other_place(np.array([3.9, 0.0, 0.0]), np.array([0.0, 3.0, 0.0]), objects, 2)[1]
         == "other_object"
     )
-    assert nearest_other_place(answer, answer, objects[:1][:0], 1) == (np.inf, None)
+    assert nearest_other_place(answer, answer, [], 1) == (np.inf, None)
     per_query = {
         QueryKey("c", 0, "1"): {
             "moved": True,
