@@ -393,7 +393,8 @@ def load_detector_weights(net: ProposalNet, weights: str | None) -> str:
         return "random"
     data, digest = read_checkpoint(path)
     if data.get("format") == CHECKPOINT_FORMAT:
-        saved = DetectorConfig(**{**data["config"], "weights": None}).architecture()
+        fields: dict[str, Any] = {**data["config"], "weights": None}
+        saved = DetectorConfig(**fields).architecture()
         for name, value in net.config.architecture().items():
             if saved[name] != value:
                 raise InputError(
