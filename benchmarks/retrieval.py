@@ -8,8 +8,10 @@ shipped model was trained and validated on), with the shipped retrieval model (o
   box holds the query's object (IoU >= 0.5 with the object's true box in that frame), over every
   query; also how many frames and queries each strategy selected. ``default`` is the pipeline's
   own selection, the clip-level decision (:mod:`egoloc.stages.consensus`) on the clip's poses
-  (posed and registered as the pipeline does, cached in the work folder); the others are the
-  per-frame strategies of :mod:`egoloc.retrieval.peaks` with their default settings;
+  (posed and registered as the pipeline does, cached in the work folder); ``best_box`` is the
+  same decision with each frame's best box instead of the fused boxes (``fuse_iou`` 1); the
+  others are the per-frame strategies of :mod:`egoloc.retrieval.peaks` with their default
+  settings;
 - speed, measured in one run on one machine over the first ``--speed-frames`` frames of one
   clip: ``floor_s_per_frame`` (the bare detector forward on frames already in memory, the
   floor), ``one_query_s_per_frame`` (:func:`score_clip` with one query: frame reading, crop,
@@ -84,6 +86,16 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
+DECISIONS = {
+    "default": PipelineConfig(),
+    "best_box": dataclasses.replace(
+        PipelineConfig(), consensus=dataclasses.replace(PipelineConfig().consensus, fuse_iou=1.0)
+    ),
+}
+"""The clip-level decisions measured: the pipeline's default, and the same with each response
+frame's best box alone."""
+
+
 def _decided(
     dataset: Dataset,
     clip: str,
@@ -91,9 +103,9 @@ def _decided(
     responses: list[QueryResponse],
     model: RetrievalModel,
     work: Path,
+    config: PipelineConfig,
 ) -> list[QueryResponse]:
-    """The pipeline's default selection of a clip's queries: the clip-level decision."""
-    config = PipelineConfig()
+    """A clip-level decision's selection of a clip's queries."""
     poses = clip_poses(dataset, clip, work, config.sfm)
     models = Models(model)
     return [
@@ -111,7 +123,7 @@ def selection_figures(
 ) -> dict[str, Any]:
     """Score every clip once; per strategy, count selected frames that hold the object."""
     model_id = model_identity(model)
-    names = ("default", *MEASURED)
+    names = (*DECISIONS, *MEASURED)
     hits = dict.fromkeys(names, 0)
     selected = dict.fromkeys(names, 0)
     answered = dict.fromkeys(names, 0)
@@ -124,8 +136,9 @@ def selection_figures(
             model, manifest.frames, clip, clip_queries, scoring, model_id=model_id
         )
         for strategy in names:
-            if strategy == "default":
-                chosen = _decided(dataset, clip, clip_queries, responses, model, work)
+            if strategy in DECISIONS:
+                config = DECISIONS[strategy]
+                chosen = _decided(dataset, clip, clip_queries, responses, model, work, config)
             else:
                 chosen = select_responses(responses, clip_queries, PeakConfig(strategy=strategy))
             for q, r in zip(clip_queries, chosen, strict=True):

@@ -97,6 +97,10 @@ class ConsensusConfig:
             place is the answer even when no candidate cluster formed there (a short track of
             small boxes); with most of them not, the object was put there after the query
             frame, and no cluster there is chosen (0: the crop's place is not checked).
+        fuse_iou: a response frame's box is the weighted mean of the chosen place's boxes in
+            that frame that overlap its best-scoring one by at least this IoU, weighed by
+            their scores (:func:`egoloc.stages.consensus.fuse_boxes`; 1: the best box alone).
+            A frame often has several boxes on the object, each off in its own way.
     """
 
     enabled: bool = True
@@ -124,6 +128,7 @@ class ConsensusConfig:
     appearance_bins: int = 8
     support_views: int = 2
     crop_colour: float = 0.5
+    fuse_iou: float = 0.3
 
     def __post_init__(self) -> None:
         checks = {
@@ -148,6 +153,7 @@ class ConsensusConfig:
             "appearance_bins": 1 <= self.appearance_bins <= 256,
             "support_views": self.support_views >= 0,
             "crop_colour": 0 <= self.crop_colour <= 1,
+            "fuse_iou": 0 < self.fuse_iou <= 1,
         }
         expected = {
             "bandwidth": "a number > 0",
@@ -171,6 +177,7 @@ class ConsensusConfig:
             "appearance_bins": "an integer in [1, 256]",
             "support_views": "an integer >= 0",
             "crop_colour": "a number in [0, 1]",
+            "fuse_iou": "a number in (0, 1]",
         }
         for name, ok in checks.items():
             if not ok:

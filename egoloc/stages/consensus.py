@@ -15,7 +15,8 @@ scores alike on small objects.
 
 The winning hypothesis (:func:`egoloc.geometry.consensus.choose_hypothesis`: the most recently
 seen of the well-supported places) gives the response: the last run of frames before the query
-frame that see it, each with its best box there. Optionally the visual crop helps to recognise
+frame that see it, each with the score-weighted mean of its boxes there that overlap the best
+one (:func:`fuse_boxes`). Optionally the visual crop helps to recognise
 the object's cluster: the crop's own frame (after the query frame) is lifted like a candidate,
 and a supported hypothesis within ``crop_radius`` of it is preferred. With ``crop_colour`` that
 place is first checked in the frames before the query frame: where most of its views there
@@ -474,6 +475,28 @@ def _not_emptied(
     ]
 
 
+def fuse_boxes(boxes: np.ndarray, scores: np.ndarray, min_iou: float) -> np.ndarray:
+    """One frame's box of a place from its candidate boxes there.
+
+    Args:
+        boxes: ``(K, 4)`` the place's boxes in one frame (``K >= 1``), ``x1, y1, x2, y2``.
+        scores: ``(K,)`` their weights (> 0).
+        min_iou: the boxes overlapping the best-scoring one by at least this IoU are fused
+            (1: the best box alone).
+
+    Returns:
+        ``(4,)`` the score-weighted mean of those boxes (the best one among them).
+    """
+    best = boxes[int(np.argmax(scores))]
+    lo = np.maximum(boxes[:, :2], best[:2])
+    hi = np.minimum(boxes[:, 2:], best[2:])
+    inter = np.prod(np.clip(hi - lo, 0, None), axis=1)
+    area = np.prod(boxes[:, 2:] - boxes[:, :2], axis=1)
+    iou = inter / np.maximum(area + np.prod(best[2:] - best[:2]) - inter, 1e-12)
+    near = iou >= min_iou - 1e-9
+    return (boxes[near] * scores[near, None]).sum(axis=0) / scores[near].sum()
+
+
 def _prefer_crop(
     hypotheses: list[Hypothesis], anchor: np.ndarray | None, config: ConsensusConfig
 ) -> Hypothesis | None:
@@ -740,10 +763,8 @@ def _decide_once(
     selected = []
     for frame in run.tolist():
         here = members[lifted.frames[members] == frame]
-        best = here[np.argmax(lifted.scores[here])]
-        selected.append(
-            SelectedFrame(int(frame), box4(lifted.boxes[best]), float(lifted.scores[best]))
-        )
+        box = fuse_boxes(lifted.boxes[here], lifted.scores[here], config.fuse_iou)
+        selected.append(SelectedFrame(int(frame), box4(box), float(lifted.scores[here].max())))
     out = dataclasses.replace(
         response, selected=selected, strategy="consensus", place=tuple(chosen.centre)
     )

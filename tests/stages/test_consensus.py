@@ -16,7 +16,7 @@ from egoloc.geometry.pose import look_at
 from egoloc.geometry.sfm.record import ClipPoses
 from egoloc.geometry.sim3 import Sim3
 from egoloc.retrieval.result import ClipProposals, QueryResponse
-from egoloc.stages.consensus import decide
+from egoloc.stages.consensus import decide, fuse_boxes
 from egoloc.stages.localize import localize
 from egoloc.vq3d import LocalizationConfig
 
@@ -126,6 +126,33 @@ def test_the_crop_place_recognises_the_object_among_two_supported_places():
     assert [s.frame for s in decide(response, poses, depth, off, crop=crop).response.selected] == [
         6, 7, 8, 9,
     ]  # fmt: skip
+
+
+def test_fused_boxes_are_the_score_weighted_mean_of_those_on_the_best_one():
+    boxes = np.array([[0, 0, 10, 10], [2, 0, 12, 10], [0, 0, 10, 30], [40, 40, 50, 50]], float)
+    scores = np.array([0.6, 0.3, 0.1, 0.5])  # IoU with the best: 1, 2/3, 1/3, 0
+    np.testing.assert_allclose(fuse_boxes(boxes, scores, 0.5), [2 / 3, 0, 32 / 3, 10])
+    np.testing.assert_allclose(fuse_boxes(boxes, scores, 0.3), [0.6, 0, 10.6, 12])
+    np.testing.assert_allclose(fuse_boxes(boxes, scores, 1.0), boxes[0])  # the best alone
+    np.testing.assert_allclose(fuse_boxes(boxes[3:], scores[3:], 0.3), boxes[3])
+
+
+def test_each_response_frame_fuses_the_chosen_places_boxes_there():
+    poses = _poses()
+    sightings = {f: [(OBJECT, 0.6), (OBJECT, 0.3)] for f in range(5)}
+    response = _response(poses, sightings)
+    response.candidate_boxes[:5, 1] += [2, 0, 2, 0]  # a second box on the object, 2 px right
+    first = response.candidate_boxes[:5, 0].astype(np.float64)
+    d = decide(response, poses, PointDepth(poses), ConsensusConfig())
+    assert [s.frame for s in d.response.selected] == list(range(5))
+    # 8 px boxes 2 px apart overlap by IoU 0.6: their mean, 2/3 and 1/3, is 2/3 px right
+    fused = np.array([s.box for s in d.response.selected])
+    np.testing.assert_allclose(fused, first + [2 / 3, 0, 2 / 3, 0], atol=1e-4)
+    assert [s.score for s in d.response.selected] == pytest.approx([0.6] * 5)
+    alone = decide(response, poses, PointDepth(poses), ConsensusConfig(fuse_iou=1.0))
+    np.testing.assert_allclose([s.box for s in alone.response.selected], first, atol=1e-4)
+    with pytest.raises(InputError, match="fuse_iou: expected a number in \\(0, 1\\]"):
+        ConsensusConfig(fuse_iou=0.0)
 
 
 def test_no_pose_no_depth_and_no_support_give_no_answer_with_the_reason():
