@@ -37,7 +37,7 @@ import torch
 from torchvision.ops import box_iou
 
 from egoloc.data.ego4d.records import FrameBox, QueryKey
-from egoloc.data.synthetic.truth import ObjectTruth, load_clip_truth, query_moved, query_object
+from egoloc.data.synthetic.truth import ObjectTruth, load_clip_truth, query_object
 from egoloc.evaluation import EvalResult, evaluate, success_threshold
 from egoloc.pipeline import ClipResult, Dataset, predictions_for
 from egoloc.retrieval.result import QueryResponse
@@ -186,20 +186,21 @@ def classify(
         row = rows.get(q3.key)
         if row is None:
             continue
-        moved = query_moved(manifest, q2.key)
+        clip = q2.key.clip_uid
+        if clip not in truths:
+            truths[clip] = load_clip_truth(manifest, clip)
+        truth = truths[clip]
+        object_id = query_object(manifest, q2.key)
+        moved = truth.objects[object_id - 1].moved
         loc = locations.get(q2.key)
         wrong_place = None
         if loc is None or loc.world is None or row.l2 is None:
             cls = _no_answer_class(None if loc is None else loc.reason)
         else:
-            clip = q2.key.clip_uid
-            if clip not in truths:
-                truths[clip] = load_clip_truth(manifest, clip)
-            truth = truths[clip]
             target = gt[q3.key]
             assert target.box1 is not None
             nearest_other, place = nearest_other_place(
-                loc.world, target.box1.center_scan, truth.objects, query_object(manifest, q2.key)
+                loc.world, target.box1.center_scan, truth.objects, object_id
             )
             if nearest_other < row.l2:
                 cls, wrong_place = "wrong_object", place

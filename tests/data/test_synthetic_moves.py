@@ -29,8 +29,11 @@ from egoloc.data.synthetic.truth import (
     query_moved,
     query_object,
 )
+from egoloc.diagnostics import classify
 from egoloc.geometry.pose import transform_points
+from egoloc.pipeline import ClipResult, Dataset
 from egoloc.utils.io import settings_hash
+from egoloc.vq3d import QueryLocation
 
 MOVING = WorldSettings(
     scenes=1,
@@ -127,6 +130,32 @@ def test_vq3d_truth_is_the_place_of_the_response_track(world: Manifest) -> None:
         assert np.linalg.norm(q.box2.center_scan - place.centre) < 0.15
         moved += obj.moved
     assert moved >= 1
+
+
+def test_diagnostics_tell_a_moved_objects_answers_by_the_place_they_land_on(
+    world: Manifest,
+) -> None:
+    dataset = Dataset.from_manifest(world)
+    links = dataset.links
+    moved = [(q3, q2) for q3, q2 in links if query_moved(world, q2.key)]
+    still = [(q3, q2) for q3, q2 in links if not query_moved(world, q2.key)]
+    assert moved and len(still) >= 2
+    (m3, m2), (s3, s2), (n3, n2) = moved[0], still[0], still[1]
+    clip = m2.key.clip_uid
+    obj = load_clip_truth(world, clip).object(query_object(world, m2.key))
+    later = obj.placements[2].centre  # where the visual crop shows it, after the query frame
+    answers = {
+        m2.key: QueryLocation(later, None, None, "metres"),
+        s2.key: QueryLocation(s3.box1.center_scan, None, None, "metres"),
+        n2.key: QueryLocation(None, None, None, "metres", reason="no depth in any view"),
+    }
+    _, per_query = classify(dataset, [ClipResult(clip, answers, {}, None, None, {})])
+    wrong, ok, no_depth = per_query[m3.key], per_query[s3.key], per_query[n3.key]
+    assert wrong["moved"] and not ok["moved"] and not no_depth["moved"]
+    assert wrong["class"] == "wrong_object" and wrong["wrong_place"] == "later_place"
+    assert wrong["l2"] == pytest.approx(np.linalg.norm(later - m3.box1.center_scan))
+    assert ok["class"] == "ok" and ok["l2"] == pytest.approx(0) and ok["wrong_place"] is None
+    assert no_depth["class"] == "no_depth" and no_depth["l2"] is None
 
 
 def test_new_places_rest_on_surfaces_clear_of_everything(world: Manifest) -> None:
