@@ -8,8 +8,8 @@ shipped model was trained and validated on), with the shipped retrieval model (o
   box holds the query's object (IoU >= 0.5 with the object's true box in that frame), over every
   query; also how many frames and queries each strategy selected. ``default`` is the pipeline's
   own selection, the clip-level decision (:mod:`egoloc.stages.consensus`) on the clip's poses
-  (posed and registered as the pipeline does, cached in the work folder); ``best_box`` is the
-  same decision with each frame's best box instead of the fused boxes (``fuse_iou`` 1); the
+  (posed and registered as the pipeline does, cached in the work folder); ``fused_boxes`` is
+  the same decision with each frame's boxes on the chosen place fused (``fuse_iou`` 0.3); the
   others are the per-frame strategies of :mod:`egoloc.retrieval.peaks` with their default
   settings;
 - speed, measured in one run on one machine over the first ``--speed-frames`` frames of one
@@ -88,12 +88,12 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
 
 DECISIONS = {
     "default": PipelineConfig(),
-    "best_box": dataclasses.replace(
-        PipelineConfig(), consensus=dataclasses.replace(PipelineConfig().consensus, fuse_iou=1.0)
+    "fused_boxes": dataclasses.replace(
+        PipelineConfig(), consensus=dataclasses.replace(PipelineConfig().consensus, fuse_iou=0.3)
     ),
 }
 """The clip-level decisions measured: the pipeline's default, and the same with each response
-frame's best box alone."""
+frame's boxes on the chosen place fused."""
 
 
 def _decided(

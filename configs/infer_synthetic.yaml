@@ -35,8 +35,8 @@ pipeline:
     support_views: 2    # a place is chosen by its best 2 frame scores, not their sum over all
     crop_colour: 0.5    # the crop's place counts as seen before the query frame when its views
                         # there agree in colour >= 0.5 x as well as those after the crop's frame
-    fuse_iou: 0.3       # a response frame's box: the score-weighted mean of the place's boxes
-                        # there that overlap its best one by IoU >= 0.3
+    fuse_iou: 1.0       # a response frame's box: its best one (< 1: the score-weighted mean of
+                        # the place's boxes there overlapping the best by at least that IoU)
   localization:
     method: backproject
     aggregation: weighted

@@ -97,10 +97,12 @@ class ConsensusConfig:
             place is the answer even when no candidate cluster formed there (a short track of
             small boxes); with most of them not, the object was put there after the query
             frame, and no cluster there is chosen (0: the crop's place is not checked).
-        fuse_iou: a response frame's box is the weighted mean of the chosen place's boxes in
-            that frame that overlap its best-scoring one by at least this IoU, weighed by
-            their scores (:func:`egoloc.stages.consensus.fuse_boxes`; 1: the best box alone).
-            A frame often has several boxes on the object, each off in its own way.
+        fuse_iou: a response frame's box is the score-weighted mean of the chosen place's
+            boxes in that frame that overlap its best-scoring one by at least this IoU
+            (:func:`egoloc.stages.consensus.fuse_boxes`; 1: the best box alone). A frame often
+            has several boxes on the object, each off in its own way; fusing them at 0.3 held
+            the object in more response frames on one world and fewer on another
+            (``benchmarks/retrieval.py``, ``fused_boxes``), so the default keeps the best box.
     """
 
     enabled: bool = True
@@ -128,7 +130,7 @@ class ConsensusConfig:
     appearance_bins: int = 8
     support_views: int = 2
     crop_colour: float = 0.5
-    fuse_iou: float = 0.3
+    fuse_iou: float = 1.0
 
     def __post_init__(self) -> None:
         checks = {

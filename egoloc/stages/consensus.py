@@ -15,10 +15,11 @@ scores alike on small objects.
 
 The winning hypothesis (:func:`egoloc.geometry.consensus.choose_hypothesis`: the most recently
 seen of the well-supported places) gives the response: the last run of frames before the query
-frame that see it, each with the score-weighted mean of its boxes there that overlap the best
-one (:func:`fuse_boxes`). Optionally the visual crop helps to recognise
-the object's cluster: the crop's own frame (after the query frame) is lifted like a candidate,
-and a supported hypothesis within ``crop_radius`` of it is preferred. With ``crop_colour`` that
+frame that see it, each with its best box there (or, with ``fuse_iou`` below 1, the
+score-weighted mean of its boxes there that overlap the best one: :func:`fuse_boxes`).
+Optionally the visual crop helps to recognise the object's cluster: the crop's own frame (after
+the query frame) is lifted like a candidate, and a supported hypothesis within ``crop_radius``
+of it is preferred. With ``crop_colour`` that
 place is first checked in the frames before the query frame: where most of its views there
 agree in colour with the crop (against its views from the crop's frame on), it is the answer
 even without a cluster (the short track of a small object); where they do not, the object was

@@ -137,20 +137,22 @@ def test_fused_boxes_are_the_score_weighted_mean_of_those_on_the_best_one():
     np.testing.assert_allclose(fuse_boxes(boxes[3:], scores[3:], 0.3), boxes[3])
 
 
-def test_each_response_frame_fuses_the_chosen_places_boxes_there():
+def test_a_response_frame_may_fuse_the_chosen_places_boxes_there():
     poses = _poses()
     sightings = {f: [(OBJECT, 0.6), (OBJECT, 0.3)] for f in range(5)}
     response = _response(poses, sightings)
     response.candidate_boxes[:5, 1] += [2, 0, 2, 0]  # a second box on the object, 2 px right
     first = response.candidate_boxes[:5, 0].astype(np.float64)
-    d = decide(response, poses, PointDepth(poses), ConsensusConfig())
+    d = decide(response, poses, PointDepth(poses), ConsensusConfig(fuse_iou=0.5))
     assert [s.frame for s in d.response.selected] == list(range(5))
     # 8 px boxes 2 px apart overlap by IoU 0.6: their mean, 2/3 and 1/3, is 2/3 px right
     fused = np.array([s.box for s in d.response.selected])
     np.testing.assert_allclose(fused, first + [2 / 3, 0, 2 / 3, 0], atol=1e-4)
     assert [s.score for s in d.response.selected] == pytest.approx([0.6] * 5)
-    alone = decide(response, poses, PointDepth(poses), ConsensusConfig(fuse_iou=1.0))
+    alone = decide(response, poses, PointDepth(poses), ConsensusConfig())  # the best box
     np.testing.assert_allclose([s.box for s in alone.response.selected], first, atol=1e-4)
+    apart = decide(response, poses, PointDepth(poses), ConsensusConfig(fuse_iou=0.7))
+    np.testing.assert_allclose([s.box for s in apart.response.selected], first, atol=1e-4)
     with pytest.raises(InputError, match="fuse_iou: expected a number in \\(0, 1\\]"):
         ConsensusConfig(fuse_iou=0.0)
 
