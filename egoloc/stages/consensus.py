@@ -19,13 +19,13 @@ frame that see it, each with its best box there (or, with ``fuse_iou`` below 1, 
 score-weighted mean of its boxes there that overlap the best one: :func:`fuse_boxes`).
 Optionally the visual crop helps to recognise the object's cluster: the crop's own frame (after
 the query frame) is lifted like a candidate, and a supported hypothesis within ``crop_radius``
-of it is preferred. With ``crop_colour`` that
-place is first checked in the frames before the query frame: where most of its views there
-agree in colour with the crop (against its views from the crop's frame on), it is the answer
-even without a cluster (the short track of a small object); where they do not, the object was
-put there after the query frame and nothing gathered there is chosen. The crop never gives the
-answer itself: the answer's point always comes from the sightings before the query frame, and
-an object moved after the query frame has no such sighting near the crop.
+of it is preferred. With ``crop_colour`` that place is first checked in the frames before the
+query frame: where most of its views there agree in colour with the crop (against its views from
+the crop's frame on), it is the answer even without a cluster (the short track of a small
+object); where they do not, the object was put there after the query frame and nothing gathered
+there is chosen. The crop never gives the answer itself: the answer's point always comes from
+the sightings before the query frame, and an object moved after the query frame has no such
+sighting near the crop.
 
 With ``expansion``, the chosen place's confident views (those that look like the crop and
 whose 3D point lies at the chosen place: a look-alike elsewhere is refused) become extra visual
@@ -486,7 +486,7 @@ def fuse_boxes(boxes: np.ndarray, scores: np.ndarray, min_iou: float) -> np.ndar
             (1: the best box alone).
 
     Returns:
-        ``(4,)`` the score-weighted mean of those boxes (the best one among them).
+        ``(4,)`` the score-weighted mean of those boxes (the best one is always among them).
     """
     best = boxes[int(np.argmax(scores))]
     lo = np.maximum(boxes[:, :2], best[:2])
