@@ -49,6 +49,7 @@ from egoloc.data.synthetic.cli import add_world_arguments, world_settings
 from egoloc.data.synthetic.export import generate_world
 from egoloc.data.synthetic.settings import WorldSettings
 from egoloc.data.synthetic.truth import load_clip_truth, query_object
+from egoloc.geometry.sfm.record import ClipPoses
 from egoloc.models.module import DEFAULT_CHECKPOINT, SHIPPED_MODEL_SEEDS, RetrievalModel
 from egoloc.pipeline import Dataset, PipelineConfig, clip_poses, decide_query
 from egoloc.retrieval.peaks import STRATEGIES, PeakConfig
@@ -101,13 +102,11 @@ def _decided(
     clip: str,
     queries: list[VQ2DQuery],
     responses: list[QueryResponse],
-    model: RetrievalModel,
-    work: Path,
+    poses: ClipPoses,
+    models: Models,
     config: PipelineConfig,
 ) -> list[QueryResponse]:
     """A clip-level decision's selection of a clip's queries."""
-    poses = clip_poses(dataset, clip, work, config.sfm)
-    models = Models(model)
     return [
         decide_query(dataset, clip, q, r, poses, models, config).response
         for q, r in zip(queries, responses, strict=True)
@@ -128,21 +127,24 @@ def selection_figures(
     selected = dict.fromkeys(names, 0)
     answered = dict.fromkeys(names, 0)
     dataset = Dataset.from_manifest(manifest)
+    models = Models(model)
     clips = sorted({q.key.clip_uid for q in queries})
     for clip in tqdm(clips, desc="retrieval benchmark", unit="clip"):
         clip_queries = [q for q in queries if q.key.clip_uid == clip]
+        columns = [query_object(manifest, q.key) - 1 for q in clip_queries]
         truth = load_clip_truth(manifest, clip)
         responses = score_clip(
             model, manifest.frames, clip, clip_queries, scoring, model_id=model_id
         )
+        # the decisions differ in their consensus settings only: one pose stage serves them
+        poses = clip_poses(dataset, clip, work, DECISIONS["default"].sfm)
         for strategy in names:
             if strategy in DECISIONS:
                 config = DECISIONS[strategy]
-                chosen = _decided(dataset, clip, clip_queries, responses, model, work, config)
+                chosen = _decided(dataset, clip, clip_queries, responses, poses, models, config)
             else:
                 chosen = select_responses(responses, clip_queries, PeakConfig(strategy=strategy))
-            for q, r in zip(clip_queries, chosen, strict=True):
-                column = query_object(manifest, q.key) - 1
+            for column, r in zip(columns, chosen, strict=True):
                 picked = r.selected
                 selected[strategy] += len(picked)
                 answered[strategy] += bool(picked)

@@ -191,7 +191,7 @@ def classify(
             truths[clip] = load_clip_truth(manifest, clip)
         truth = truths[clip]
         object_id = query_object(manifest, q2.key)
-        moved = truth.objects[object_id - 1].moved
+        moved = truth.object(object_id).moved
         loc = locations.get(q2.key)
         wrong_place = None
         if loc is None or loc.world is None or row.l2 is None:
