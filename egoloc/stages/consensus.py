@@ -48,6 +48,8 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
+import torch
+from torchvision.ops import box_iou
 
 from egoloc.geometry.consensus import (
     ConsensusConfig,
@@ -488,12 +490,8 @@ def fuse_boxes(boxes: np.ndarray, scores: np.ndarray, min_iou: float) -> np.ndar
     Returns:
         ``(4,)`` the score-weighted mean of those boxes (the best one is always among them).
     """
-    best = boxes[int(np.argmax(scores))]
-    lo = np.maximum(boxes[:, :2], best[:2])
-    hi = np.minimum(boxes[:, 2:], best[2:])
-    inter = np.prod(np.clip(hi - lo, 0, None), axis=1)
-    area = np.prod(boxes[:, 2:] - boxes[:, :2], axis=1)
-    iou = inter / np.maximum(area + np.prod(best[2:] - best[:2]) - inter, 1e-12)
+    both = torch.from_numpy(np.asarray(boxes, dtype=np.float64))
+    iou = box_iou(both[int(np.argmax(scores))][None], both)[0].numpy()
     near = iou >= min_iou - 1e-9
     return (boxes[near] * scores[near, None]).sum(axis=0) / scores[near].sum()
 
