@@ -7,9 +7,13 @@ folder is absent.
 
 from __future__ import annotations
 
+import dataclasses
+import importlib.util
 import os
+import sys
 from collections.abc import Callable
 from pathlib import Path
+from types import ModuleType
 from typing import Any
 
 import pytest
@@ -89,3 +93,88 @@ def exact_poses() -> Callable[..., Any]:
         return poses
 
     return make
+
+
+# a tiny randomly initialised detector and head: the plumbing of infer.py does not depend on
+# what the model has learnt
+TINY_DETECTOR = dict(
+    backbone="resnet18", weights=None, num_proposals=16, roi_size=4, min_size=120,
+    max_size=160, fpn_channels=16, returned_layers=[1, 2], anchor_sizes=[8, 16, 32],
+)  # fmt: skip
+TINY_HEAD = dict(in_channels=16, channels=16, num_blocks=1, hidden=16, embed_dim=8, groups=4)
+TINY_CROP = {"context": 4, "size": 32}
+# two clips of one scene, so that a run can be split into two shards
+TINY_WORLD = {
+    "scenes": 1, "clips_per_scene": 2, "frames": 40, "queries_per_clip": 2,
+    "difficulty": "easy", "width": 320, "height": 240, "renderings_per_scan": 12,
+}  # fmt: skip
+
+
+def _import_infer() -> ModuleType:
+    spec = importlib.util.spec_from_file_location("infer", REPO / "infer.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["infer"] = module  # jsonargparse resolves main's annotations through it
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture
+def infer() -> ModuleType:
+    """``infer.py`` freshly imported as the module ``infer``."""
+    return _import_infer()
+
+
+@pytest.fixture(scope="session")
+def tiny_model(tmp_path_factory, write_random_model) -> Path:
+    """A retrieval checkpoint of :data:`TINY_DETECTOR` and a random :data:`TINY_HEAD`."""
+    path = tmp_path_factory.mktemp("tiny_model") / "model.pt"
+    return write_random_model(path, TINY_DETECTOR, TINY_HEAD, TINY_CROP)
+
+
+@dataclasses.dataclass(frozen=True)
+class InferRun:
+    """infer.py run on :data:`TINY_WORLD` as two shards in ``out`` (the embedded default's
+    code path: no --data), with the summaries of its four calls in order: shard 0, a merge
+    missing shard 1, shard 1, the full merge."""
+
+    infer: ModuleType
+    out: Path
+    model: Path
+    pipeline: Any  # the PipelineConfig of every call
+    first: dict[str, Any]
+    partial: dict[str, Any]
+    second: dict[str, Any]
+    merged: dict[str, Any]
+
+    def run(self, **kwargs: Any) -> dict[str, Any]:
+        """``infer.main(out=..., model=..., pipeline=..., **kwargs)`` with the tiny model's
+        random detector drawn the same way every time (its weights are part of the retrieval
+        cache's key)."""
+        import torch
+
+        torch.manual_seed(0)
+        return self.infer.main(
+            **{"out": self.out, "model": self.model, "pipeline": self.pipeline, **kwargs}
+        )
+
+
+@pytest.fixture(scope="session")
+def infer_run(tmp_path_factory, tiny_model) -> InferRun:
+    """The sharded run of infer.py (:class:`InferRun`), made once for every test that reads
+    it or reruns parts of it from its caches. SIFT keeps 2048 features a frame and starts from
+    the full-size image (``first_octave`` 0): the default's 8192 features of the doubled image
+    only slow a 320x240 clip down."""
+    from egoloc.geometry.sfm.config import SfMConfig
+    from egoloc.pipeline import PipelineConfig
+
+    infer = _import_infer()
+    infer.DEFAULT_WORLD = TINY_WORLD
+    pipeline = PipelineConfig(sfm=SfMConfig(max_num_features=2048, first_octave=0))
+    out = tmp_path_factory.mktemp("infer")
+    base = InferRun(infer, out, tiny_model, pipeline, {}, {}, {}, {})
+    first = base.run(num_shards=2, shard_index=0)
+    partial = base.run(num_shards=2, merge=True)
+    second = base.run(num_shards=2, shard_index=1)
+    merged = base.run(num_shards=2, merge=True)
+    return dataclasses.replace(base, first=first, partial=partial, second=second, merged=merged)

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import re
 import sys
-from collections import defaultdict
+from collections import Counter, defaultdict
 from pathlib import Path
 
 import numpy as np
@@ -244,18 +244,7 @@ def test_locate_records_its_answer_or_why_there_is_none(tmp_path, exact_poses):
     assert f"query: no answer ({answer.reason})" in texts
 
 
-def _infer_module():
-    import importlib.util
-
-    repo = Path(__file__).resolve().parents[1]
-    spec = importlib.util.spec_from_file_location("infer", repo / "infer.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["infer"] = module  # jsonargparse resolves main's annotations through it
-    spec.loader.exec_module(module)
-    return module
-
-
-def test_without_the_sdk_rerun_says_how_to_install_it_at_once(tmp_path, monkeypatch, capsys):
+def test_without_the_sdk_rerun_says_how_to_install_it_at_once(tmp_path, monkeypatch, capsys, infer):
     from egoloc.cli import main
 
     monkeypatch.setitem(sys.modules, "rerun", None)  # `import rerun` raises ImportError
@@ -263,7 +252,7 @@ def test_without_the_sdk_rerun_says_how_to_install_it_at_once(tmp_path, monkeypa
         check_recording_target(tmp_path / "x.rrd")
     out = tmp_path / "out"
     with pytest.raises(InputError, match=re.escape(INSTALL)):
-        _infer_module().main(out=out, rerun=tmp_path / "x.rrd")
+        infer.main(out=out, rerun=tmp_path / "x.rrd")
     assert not out.exists()  # no world made
     # egoloc locate: before the video is even opened
     code = main(["locate", "--video", "none.mp4", "--query", "none.jpg", "--rerun", "x.rrd"])
@@ -271,40 +260,27 @@ def test_without_the_sdk_rerun_says_how_to_install_it_at_once(tmp_path, monkeypa
     assert code == 2 and INSTALL in err and "none.mp4" not in err
 
 
-# a tiny randomly initialised detector and head (the recording does not depend on what a model
-# has learnt), and a one-clip world
-TINY_DETECTOR = dict(
-    backbone="resnet18", weights=None, num_proposals=16, roi_size=4, min_size=120,
-    max_size=160, fpn_channels=16, returned_layers=[1, 2], anchor_sizes=[8, 16, 32],
-)  # fmt: skip
-TINY_HEAD = dict(in_channels=16, channels=16, num_blocks=1, hidden=16, embed_dim=8, groups=4)
-TINY_WORLD = {
-    "scenes": 1, "clips_per_scene": 1, "frames": 40, "queries_per_clip": 2,
-    "difficulty": "easy", "width": 320, "height": 240, "renderings_per_scan": 24,
-}  # fmt: skip
-
-
 @pytest.mark.slow
-def test_infer_records_every_clip_and_query_of_the_run(tmp_path, write_random_model):
-    import torch
-
+def test_infer_records_every_clip_and_query_of_the_run(tmp_path, infer_run):
+    """The shared run of infer.py answered again (poses and scores from its caches), with a
+    recording: every clip's frames, scene and query scores, and each answer beside its truth."""
+    from egoloc.data.ego4d.vq2d import load_vq2d
     from egoloc.data.manifest import Manifest
 
-    infer = _infer_module()
-    infer.DEFAULT_WORLD = TINY_WORLD
-    out, rrd = tmp_path / "out", tmp_path / "rec" / "run.rrd"
-    model = write_random_model(
-        tmp_path / "model.pt", TINY_DETECTOR, TINY_HEAD, {"context": 4, "size": 32}
-    )
-    torch.manual_seed(0)
-    args = ["--out", str(out), "--model", str(model), "--report", "false", "--rerun", str(rrd)]
-    assert infer.cli(args) == 0
+    rrd = tmp_path / "rec" / "run.rrd"
+    assert infer_run.run(report=False, rerun=rrd)["complete"]
     static, frames, _ = _read_back(rrd)
-    manifest = Manifest.load(out / "world")
-    (clip,) = {p.split("/")[2] for p in static | set(frames) if p.startswith("/clips/")}
-    assert frames[f"/clips/{clip}/world/camera/image"] == set(manifest.frames.frame_numbers(clip))
-    assert f"/clips/{clip}/world/points" in static and frames[f"/clips/{clip}/world/camera"]
-    scores = {p for p in frames if p.startswith(f"/clips/{clip}/query_") and p.endswith("/score")}
-    assert len(scores) == TINY_WORLD["queries_per_clip"]
+    manifest = Manifest.load(infer_run.out / "world")
+    queries = Counter(key.clip_uid for key in load_vq2d(manifest.vq2d).by_key)
+    clips = {p.split("/")[2] for p in static | set(frames) if p.startswith("/clips/")}
+    assert clips == set(queries) and len(clips) == 2
+    for clip in clips:
+        camera = frames[f"/clips/{clip}/world/camera/image"]
+        assert camera == set(manifest.frames.frame_numbers(clip))
+        assert f"/clips/{clip}/world/points" in static and frames[f"/clips/{clip}/world/camera"]
+        scores = {
+            p for p in frames if p.startswith(f"/clips/{clip}/query_") and p.endswith("/score")
+        }
+        assert len(scores) == queries[clip]
     answers = {p for p in static if p.endswith("/answer")}
     assert {p.replace("/answer", "/truth") for p in answers} <= static  # registered: the truth

@@ -34,6 +34,9 @@ from egoloc.utils.io import write_json
 pytestmark = pytest.mark.slow
 
 CONF = SfMConfig(max_num_features=2048)
+# SIFT from the full-size image, not the doubled one: a third of the time, for the tests of
+# caching and failures, where the quality of the poses is not what is judged
+FAST = dataclasses.replace(CONF, first_octave=0)
 
 
 @pytest.fixture(scope="module")
@@ -173,7 +176,7 @@ def test_renderings_that_do_not_register_fail_the_registration_only(clip, tmp_pa
     for name, _ in renderings.centres:
         cv2.imwrite(str(noise_dir / name), rng.integers(0, 255, (240, 320, 3), dtype=np.uint8))
     foreign = ReferenceRenderings(noise_dir, renderings.centres, camera)
-    poses = pose_clip(frames, foreign, tmp_path / "work", CONF, camera)
+    poses = pose_clip(frames, foreign, tmp_path / "work", FAST, camera)
     assert not poses.registered and poses.units == "reconstruction"
     assert poses.failure.startswith("registration failed")
     assert poses.posed.mean() >= 0.95  # the reconstruction itself is kept
@@ -199,33 +202,33 @@ def test_a_clip_that_does_not_reconstruct_is_a_clean_failure(clip, tmp_path) -> 
 
 def test_a_corrupt_database_is_rebuilt_on_rerun(clip, tmp_path, caplog) -> None:
     frames, _, camera, _ = clip
-    first = reconstruct(frames[:25], tmp_path, CONF, camera)
+    first = reconstruct(frames[:25], tmp_path, FAST, camera)
     assert first.posed.mean() >= 0.9
     # a rerun finds garbage where the database was (its state still says all steps were done)
     (tmp_path / "database.db").write_bytes(b"SQLite format 3\x00" + b"\xff" * 4096)
-    again = reconstruct(frames[:25], tmp_path, CONF, camera)
+    again = reconstruct(frames[:25], tmp_path, FAST, camera)
     assert database_readable(tmp_path / "database.db") and again.posed.mean() >= 0.9
     # a flipped bit that SQLite's check does not see: the seal does, and the rerun rebuilds it
     data = bytearray((tmp_path / "database.db").read_bytes())
     data[len(data) // 2] ^= 0x01
     (tmp_path / "database.db").write_bytes(bytes(data))
     with caplog.at_level(logging.WARNING, logger="egoloc.sfm"):
-        rebuilt = reconstruct(frames[:25], tmp_path, CONF, camera)
+        rebuilt = reconstruct(frames[:25], tmp_path, FAST, camera)
     assert "damaged database, rebuilding it" in caplog.text
     np.testing.assert_array_equal(rebuilt.posed, again.posed)
     caplog.clear()
     with caplog.at_level(logging.WARNING, logger="egoloc.sfm"):  # intact: nothing rebuilt
-        reconstruct(frames[:25], tmp_path, CONF, camera)
+        reconstruct(frames[:25], tmp_path, FAST, camera)
     assert "rebuilding" not in caplog.text
     # an interruption during matching: the matches are dropped, matching and mapping redone
     state = json.loads((tmp_path / "state.json").read_text())
     del state["done"]["matching"]
     write_json(tmp_path / "state.json", state, checksum=True)
-    third = reconstruct(frames[:25], tmp_path, CONF, camera)
+    third = reconstruct(frames[:25], tmp_path, FAST, camera)
     assert third.posed.mean() >= 0.9
     assert "matching" in json.loads((tmp_path / "state.json").read_text())["done"]
     # a rerun with every step done reads the models back
-    fourth = reconstruct(frames[:25], tmp_path, CONF, camera)
+    fourth = reconstruct(frames[:25], tmp_path, FAST, camera)
     np.testing.assert_array_equal(fourth.source, third.source)
     assert fourth.timings["mapping"] == third.timings["mapping"]
     # a model file cut short: the model is redone, with its matching
@@ -233,7 +236,7 @@ def test_a_corrupt_database_is_rebuilt_on_rerun(clip, tmp_path, caplog) -> None:
     images_bin.write_bytes(images_bin.read_bytes()[:1000])
     caplog.clear()
     with caplog.at_level(logging.WARNING, logger="egoloc.sfm"):
-        fifth = reconstruct(frames[:25], tmp_path, CONF, camera)
+        fifth = reconstruct(frames[:25], tmp_path, FAST, camera)
     assert "models/0: expected a COLMAP model as the mapper wrote it" in caplog.text
     assert "redoing the mapping" in caplog.text and fifth.posed.mean() >= 0.9
     assert fifth.timings["mapping"] != fourth.timings["mapping"]  # mapped again
@@ -247,7 +250,7 @@ def test_frames_localisation_refuses_are_posed_by_the_mapper_extended(
     model is cached (a rerun takes it at once, localising once), and with the extension off
     they stay unposed."""
     frames, _, camera, truth = clip
-    conf = SfMConfig(max_num_features=2048, map_every=2, loc_min_inliers=100_000)
+    conf = dataclasses.replace(FAST, map_every=2, loc_min_inliers=100_000)
     poses = reconstruct(frames, tmp_path, conf, camera)
     ext = poses.report["extension"]
     assert ext["unposed_before"] == 20 and ext["unposed_after"] == 0
