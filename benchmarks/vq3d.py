@@ -27,7 +27,9 @@ from a head that ranked it low and from a decision that passed it over; and per 
 :data:`egoloc.stages.consensus.Rule`; ``none``: no rule answered) how many queries it answered
 and how many of those are right, and which kind of place the wrong-object answers are nearest
 (``wrong_places``: a place the object left earlier, one it was carried to later, another
-object; :data:`egoloc.diagnostics.WRONG_PLACES`), both printed for the default row.
+object; :data:`egoloc.diagnostics.WRONG_PLACES`) and whether the decision had a hypothesis at
+the true place and passed it over or had none there (``wrong_causes``:
+:data:`egoloc.diagnostics.WRONG_CAUSES`), all printed for the default row.
 
     python benchmarks/vq3d.py --seed 0 --json vq3d.json [--depth-weights FILE]
 
@@ -213,6 +215,8 @@ def main(argv: list[str] | None = None) -> int:
             + ", ".join(f"{r} {c['ok']} / {c['queries']}" for r, c in figures["rules"].items())
             + "; wrong objects nearest: "
             + ", ".join(f"{k} {n}" for k, n in figures["wrong_places"].items())
+            + "; the true place among the hypotheses: "
+            + ", ".join(f"{k} {n}" for k, n in figures["wrong_causes"].items())
         )
     print("seconds per clip: " + ", ".join(f"{k} {v:.1f}" for k, v in out["s_per_clip"].items()))
     write_json(args.json, out)

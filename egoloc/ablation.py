@@ -191,8 +191,9 @@ def run_ablations(
 def run_figures(dataset: Dataset, results: list[ClipResult]) -> dict[str, Any]:
     """The official metrics of a run; with the synthetic truth also the median L2, the
     answers over 1 m, the failure classes, how often the object was among the candidates on
-    its true track and which decision rule answered (:mod:`egoloc.diagnostics`), all queries
-    and moved/unmoved apart."""
+    its true track, which decision rule answered and whether a wrong object's true place was
+    among the decision's hypotheses (:mod:`egoloc.diagnostics`), all queries and
+    moved/unmoved apart."""
     if dataset.manifest is None or dataset.manifest.ground_truth is None:
         return dict(evaluate(dataset.vq3d, predictions_for(dataset, results)).metrics)
     from egoloc.diagnostics import (
@@ -200,13 +201,14 @@ def run_figures(dataset: Dataset, results: list[ClipResult]) -> dict[str, Any]:
         classify,
         l2_summary,
         rule_counts,
+        wrong_cause_counts,
         wrong_place_counts,
     )
 
     evaluation, per_query = classify(dataset, results)
     metrics: dict[str, Any] = dict(evaluation.metrics)
     counts, rules = class_counts(per_query), rule_counts(per_query)
-    wrong = wrong_place_counts(per_query)
+    wrong, causes = wrong_place_counts(per_query), wrong_cause_counts(per_query)
     summary = l2_summary(per_query)
     metrics["median_l2"] = summary["median_l2"]
     metrics["over_1m"] = summary["over_1m"]
@@ -216,12 +218,14 @@ def run_figures(dataset: Dataset, results: list[ClipResult]) -> dict[str, Any]:
     metrics["classes"] = counts["all"]
     metrics["rules"] = rules["all"]
     metrics["wrong_places"] = wrong["all"]
+    metrics["wrong_causes"] = causes["all"]
     for group, moved in (("moved", True), ("unmoved", False)):
         metrics[group] = {
             **l2_summary(per_query, moved),
             "classes": counts[group],
             "rules": rules[group],
             "wrong_places": wrong[group],
+            "wrong_causes": causes[group],
         }
     return metrics
 

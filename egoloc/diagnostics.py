@@ -20,10 +20,11 @@ ranked it below the kept candidates, or because the decision passed it over.
 last sighting before the query frame), how often one of the frame's proposals covers the true
 box (IoU >= 0.5; where the run kept them, ``ScoringConfig.proposals``), how often one of the
 query's kept candidates does, and how often one of the candidates the clip-level decision
-lifted to 3D does. :func:`rule_counts` tells which rule of the decision gave each answer
-(:data:`egoloc.stages.consensus.Rule`) and how many of those answers are right: the rules that
-lean on the visual crop's place answer an object carried after the query frame with the place
-it was put at later.
+lifted to 3D does; :func:`truth_hypothesis` tells whether the decision had a hypothesis at
+the true place at all (:data:`WRONG_CAUSES`). :func:`rule_counts` tells which rule of the
+decision gave each answer (:data:`egoloc.stages.consensus.Rule`) and how many of those answers
+are right: the rules that lean on the visual crop's place answer an object carried after the
+query frame with the place it was put at later.
 """
 
 from __future__ import annotations
@@ -41,7 +42,7 @@ from egoloc.data.synthetic.truth import ObjectTruth, load_clip_truth, query_obje
 from egoloc.evaluation import EvalResult, evaluate, success_threshold
 from egoloc.pipeline import ClipResult, Dataset, predictions_for
 from egoloc.retrieval.result import QueryResponse
-from egoloc.stages.consensus import RULES, LiftedCandidates
+from egoloc.stages.consensus import RULES, ClipDecision, LiftedCandidates
 
 CLASSES = ("ok", "wrong_object", "off", "no_depth", "no_pose", "not_found")
 WrongPlace = Literal["earlier_place", "later_place", "other_object"]
@@ -49,6 +50,12 @@ WRONG_PLACES: tuple[WrongPlace, ...] = ("earlier_place", "later_place", "other_o
 """Where a wrong-object answer lies: nearest a place the queried object left before its
 response track (``earlier_place``), one it was carried to afterwards (``later_place``: where
 the visual crop shows it), or another object (``other_object``)."""
+WrongCause = Literal["passed_over", "not_gathered"]
+WRONG_CAUSES: tuple[WrongCause, ...] = ("passed_over", "not_gathered")
+"""Why the clip-level decision answered with a wrong object: one of its hypotheses lay at the
+true place and another was chosen (``passed_over``: the decision's rules are what failed), or
+none did (``not_gathered``: the candidates never agreed there, so the detector and the head
+are what failed)."""
 NO_RULE = "none"
 """The rule of a query no clip-level rule answered: a per-frame selection, or no answer."""
 TRACK_IOU = 0.5
@@ -145,6 +152,33 @@ def nearest_other_place(
     return dist[i], places[i][1]
 
 
+def truth_hypothesis(
+    decision: ClipDecision,
+    answer_place: np.ndarray,
+    objects: Sequence[ObjectTruth],
+    object_id: int,
+) -> int | None:
+    """Where the true place is among a decision's hypotheses.
+
+    Args:
+        decision: the query's clip-level decision (hypotheses in the scan frame).
+        answer_place: ``(3,)`` the true answer (:func:`nearest_other_place`'s).
+        objects: the clip's objects with their placements.
+        object_id: the queried object.
+
+    Returns:
+        The index in ``decision.hypotheses`` (by decreasing support) of the first hypothesis
+        nearer the true place than any other place (:func:`nearest_other_place`: chosen, it
+        would not be a wrong object); ``None`` when none is.
+    """
+    for i, h in enumerate(decision.hypotheses):
+        centre = np.asarray(h.centre)
+        other, _ = nearest_other_place(centre, answer_place, objects, object_id)
+        if float(np.linalg.norm(centre - answer_place)) < other:
+            return i
+    return None
+
+
 def _no_answer_class(reason: str | None) -> str:
     text = (reason or "").lower()
     if "depth" in text:
@@ -167,9 +201,11 @@ def classify(
         ``(metrics, per_query)``: the official evaluation, and per VQ3D key its ``class``,
         ``moved`` flag, ``l2``, ``success``, ``track`` (:func:`track_recall`, ``None``
         without a response or a searched track frame), ``rule`` (the decision's
-        :data:`~egoloc.stages.consensus.Rule`, or :data:`NO_RULE`) and ``wrong_place`` (for
+        :data:`~egoloc.stages.consensus.Rule`, or :data:`NO_RULE`), ``wrong_place`` (for
         a wrong object, the kind of place it answered, :func:`nearest_other_place`; else
-        ``None``).
+        ``None``), ``truth_rank`` (:func:`truth_hypothesis`, for a decision on poses registered
+        to the scan; else ``None``) and ``wrong_cause`` (for a
+        wrong object answered by such a decision, :data:`WRONG_CAUSES`; else ``None``).
     """
     manifest = dataset.manifest
     if manifest is None or manifest.ground_truth is None:
@@ -178,6 +214,8 @@ def classify(
     locations = {k: loc for r in results for k, loc in r.locations.items()}
     responses = {k: resp for r in results for k, resp in r.responses.items()}
     decisions = {k: d for r in results for k, d in r.decisions.items()}
+    # the decisions whose hypotheses are in the scan frame, as the truth is
+    in_scan = {r.clip_uid for r in results if r.poses is not None and r.poses.registered}
     rows = {row.key: row for row in evaluation.rows}
     gt = {q.key: q for q in dataset.vq3d.queries}
     truths: dict[str, Any] = {}
@@ -194,11 +232,17 @@ def classify(
         moved = truth.object(object_id).moved
         loc = locations.get(q2.key)
         wrong_place = None
+        target = gt[q3.key]
+        assert target.box1 is not None
+        decision = decisions.get(q2.key)
+        truth_rank = (
+            truth_hypothesis(decision, target.box1.center_scan, truth.objects, object_id)
+            if decision is not None and clip in in_scan
+            else None
+        )
         if loc is None or loc.world is None or row.l2 is None:
             cls = _no_answer_class(None if loc is None else loc.reason)
         else:
-            target = gt[q3.key]
-            assert target.box1 is not None
             nearest_other, place = nearest_other_place(
                 loc.world, target.box1.center_scan, truth.objects, object_id
             )
@@ -208,7 +252,7 @@ def classify(
                 cls = "off"
             else:
                 cls = "ok"
-        response, decision = responses.get(q2.key), decisions.get(q2.key)
+        response = responses.get(q2.key)
         track = (
             None
             if response is None
@@ -224,6 +268,14 @@ def classify(
             "track": track,
             "rule": decision.rule if decision is not None and decision.rule else NO_RULE,
             "wrong_place": wrong_place,
+            "truth_rank": truth_rank,
+            "wrong_cause": (
+                None
+                if cls != "wrong_object" or decision is None or clip not in in_scan
+                else "not_gathered"
+                if truth_rank is None
+                else "passed_over"
+            ),
         }
     return evaluation, out
 
@@ -258,6 +310,13 @@ def wrong_place_counts(per_query: dict[QueryKey, dict[str, Any]]) -> dict[str, d
     of place (:data:`WRONG_PLACES`; a query's ``wrong_place`` is ``None`` unless its class is
     ``wrong_object``)."""
     return _counts(per_query, "wrong_place", WRONG_PLACES)
+
+
+def wrong_cause_counts(per_query: dict[QueryKey, dict[str, Any]]) -> dict[str, dict[str, int]]:
+    """Per group (``all``, ``moved``, ``unmoved``), the wrong-object answers of each cause
+    (:data:`WRONG_CAUSES`; a query's ``wrong_cause`` is ``None`` unless a clip-level decision
+    on registered poses gave a wrong object)."""
+    return _counts(per_query, "wrong_cause", WRONG_CAUSES)
 
 
 def rule_counts(

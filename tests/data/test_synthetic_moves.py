@@ -4,6 +4,7 @@ renderings and ground truth following them; easy worlds keep everything in place
 from __future__ import annotations
 
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -29,8 +30,10 @@ from egoloc.data.synthetic.truth import (
     query_moved,
     query_object,
 )
-from egoloc.diagnostics import classify
+from egoloc.diagnostics import classify, wrong_cause_counts
 from egoloc.geometry.pose import transform_points
+from egoloc.geometry.sfm.record import ClipPoses
+from egoloc.geometry.sim3 import Sim3
 from egoloc.pipeline import ClipResult, Dataset
 from egoloc.utils.io import settings_hash
 from egoloc.vq3d import QueryLocation
@@ -156,6 +159,25 @@ def test_diagnostics_tell_a_moved_objects_answers_by_the_place_they_land_on(
     assert wrong["l2"] == pytest.approx(np.linalg.norm(later - m3.box1.center_scan))
     assert ok["class"] == "ok" and ok["l2"] == pytest.approx(0) and ok["wrong_place"] is None
     assert no_depth["class"] == "no_depth" and no_depth["l2"] is None
+    assert wrong["wrong_cause"] is None  # no clip-level decision
+    # a decision on registered poses that had the true place among its hypotheses and chose
+    # the later one passed it over; one that had only the later one never gathered there
+    poses = ClipPoses.unposed(range(3), None)
+    poses.sim3 = Sim3.identity()
+
+    def decided(*centres):
+        hypotheses = [SimpleNamespace(centre=np.asarray(c)) for c in centres]
+        result = ClipResult(clip, answers, {}, poses, None, {})
+        result.decisions[m2.key] = SimpleNamespace(hypotheses=hypotheses, rule="crop_cluster")
+        return classify(dataset, [result])[1][m3.key]
+
+    passed = decided(later, m3.box1.center_scan + 0.05)
+    assert passed["truth_rank"] == 1 and passed["wrong_cause"] == "passed_over"
+    assert wrong_cause_counts({m3.key: passed})["moved"] == {"passed_over": 1, "not_gathered": 0}
+    alone = decided(later)
+    assert alone["truth_rank"] is None and alone["wrong_cause"] == "not_gathered"
+    poses.sim3 = None  # hypotheses in reconstruction units: not compared with the truth
+    assert decided(later, m3.box1.center_scan)["wrong_cause"] is None
 
 
 def test_new_places_rest_on_surfaces_clear_of_everything(world: Manifest) -> None:
