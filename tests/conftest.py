@@ -108,6 +108,9 @@ TINY_WORLD = {
     "scenes": 1, "clips_per_scene": 2, "frames": 40, "queries_per_clip": 2,
     "difficulty": "easy", "width": 320, "height": 240, "renderings_per_scan": 12,
 }  # fmt: skip
+# SIFT keeps 2048 features a frame and starts from the full-size image (first_octave 0): the
+# default's 8192 features of the doubled image only slow a 320x240 clip down
+TINY_SFM = {"max_num_features": 2048, "first_octave": 0}
 
 
 def _import_infer() -> ModuleType:
@@ -158,19 +161,30 @@ class InferRun:
             **{"out": self.out, "model": self.model, "pipeline": self.pipeline, **kwargs}
         )
 
+    def cli(self, *args: str) -> int:
+        """``infer.py --out ... --model ...`` with the run's SfM settings and ``args``, the
+        random detector drawn as in :meth:`run`."""
+        import torch
+
+        sfm = [
+            f for name, value in TINY_SFM.items() for f in (f"--pipeline.sfm.{name}", str(value))
+        ]
+        torch.manual_seed(0)
+        return int(
+            self.infer.cli(["--out", str(self.out), "--model", str(self.model), *sfm, *args])
+        )
+
 
 @pytest.fixture(scope="session")
 def infer_run(tmp_path_factory, tiny_model) -> InferRun:
-    """The sharded run of infer.py (:class:`InferRun`), made once for every test that reads
-    it or reruns parts of it from its caches. SIFT keeps 2048 features a frame and starts from
-    the full-size image (``first_octave`` 0): the default's 8192 features of the doubled image
-    only slow a 320x240 clip down."""
+    """The sharded run of infer.py (:class:`InferRun`, SfM settings :data:`TINY_SFM`), made
+    once for every test that reads it or reruns parts of it from its caches."""
     from egoloc.geometry.sfm.config import SfMConfig
     from egoloc.pipeline import PipelineConfig
 
     infer = _import_infer()
     infer.DEFAULT_WORLD = TINY_WORLD
-    pipeline = PipelineConfig(sfm=SfMConfig(max_num_features=2048, first_octave=0))
+    pipeline = PipelineConfig(sfm=SfMConfig(**TINY_SFM))
     out = tmp_path_factory.mktemp("infer")
     base = InferRun(infer, out, tiny_model, pipeline, {}, {}, {}, {})
     first = base.run(num_shards=2, shard_index=0)

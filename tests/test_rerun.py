@@ -262,13 +262,14 @@ def test_without_the_sdk_rerun_says_how_to_install_it_at_once(tmp_path, monkeypa
 
 @pytest.mark.slow
 def test_infer_records_every_clip_and_query_of_the_run(tmp_path, infer_run):
-    """The shared run of infer.py answered again (poses and scores from its caches), with a
-    recording: every clip's frames, scene and query scores, and each answer beside its truth."""
+    """The shared run of infer.py answered again from the command line (poses and scores from
+    its caches), with a recording: every clip's frames, scene and query scores, and each
+    answer beside its truth."""
     from egoloc.data.ego4d.vq2d import load_vq2d
     from egoloc.data.manifest import Manifest
 
     rrd = tmp_path / "rec" / "run.rrd"
-    assert infer_run.run(report=False, rerun=rrd)["complete"]
+    assert infer_run.cli("--report", "false", "--rerun", str(rrd)) == 0
     static, frames, _ = _read_back(rrd)
     manifest = Manifest.load(infer_run.out / "world")
     queries = Counter(key.clip_uid for key in load_vq2d(manifest.vq2d).by_key)
