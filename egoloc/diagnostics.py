@@ -204,8 +204,8 @@ def classify(
         :data:`~egoloc.stages.consensus.Rule`, or :data:`NO_RULE`), ``wrong_place`` (for
         a wrong object, the kind of place it answered, :func:`nearest_other_place`; else
         ``None``), ``truth_rank`` (:func:`truth_hypothesis`, for a decision on poses registered
-        to the scan; else ``None``) and ``wrong_cause`` (for a
-        wrong object answered by such a decision, :data:`WRONG_CAUSES`; else ``None``).
+        to the scan; else ``None``) and ``wrong_cause`` (for a wrong object answered by such a
+        decision, :data:`WRONG_CAUSES`; else ``None``).
     """
     manifest = dataset.manifest
     if manifest is None or manifest.ground_truth is None:
