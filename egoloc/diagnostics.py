@@ -235,10 +235,11 @@ def classify(
         target = gt[q3.key]
         assert target.box1 is not None
         decision = decisions.get(q2.key)
+        judged = decision if clip in in_scan else None  # its hypotheses can meet the truth
         truth_rank = (
-            truth_hypothesis(decision, target.box1.center_scan, truth.objects, object_id)
-            if decision is not None and clip in in_scan
-            else None
+            None
+            if judged is None
+            else truth_hypothesis(judged, target.box1.center_scan, truth.objects, object_id)
         )
         if loc is None or loc.world is None or row.l2 is None:
             cls = _no_answer_class(None if loc is None else loc.reason)
@@ -271,7 +272,7 @@ def classify(
             "truth_rank": truth_rank,
             "wrong_cause": (
                 None
-                if cls != "wrong_object" or decision is None or clip not in in_scan
+                if cls != "wrong_object" or judged is None
                 else "not_gathered"
                 if truth_rank is None
                 else "passed_over"
