@@ -128,7 +128,14 @@ TABLES: dict[str, list[tuple[str, Variant]]] = {
         ("clip consensus, most recent supported", _consensus(crop_radius=0.0, crop_colour=0.0)),
         ("clip consensus + the crop's place (default)", _consensus()),
         ("default, candidates weighed by the head alone (no colour)", _consensus(appearance=0.0)),
-        ("default, the crop's place not checked in colour", _consensus(crop_colour=0.0)),
+        (
+            "default, the crop's place not checked before the query frame",
+            _consensus(crop_colour=0.0),
+        ),
+        (
+            "default, the crop's place judged by colour alone (no classifier)",
+            _consensus(presence="colour"),
+        ),
         ("default, support summed over all frames", _consensus(support_views=0)),
         ("default, the response views back-projected (place: fallback)", _loc(place="fallback")),
         (

@@ -54,6 +54,7 @@ from egoloc.geometry.sfm.record import ClipPoses
 from egoloc.retrieval.appearance import BoxAgreement, crop_agreement
 from egoloc.retrieval.expansion import query_expander
 from egoloc.retrieval.peaks import ORACLES, PeakConfig
+from egoloc.retrieval.presence import place_learner
 from egoloc.retrieval.redetect import box_scorer
 from egoloc.retrieval.result import QueryResponse, select_responses
 from egoloc.retrieval.scoring import ScoringConfig, prepare_query, score_clip
@@ -360,15 +361,19 @@ def decide_query(
     """The clip-level decision of one query of the dataset: its candidates lifted with the
     localisation's depth source, its visual crop (a frame of the clip) to recognise them
     (with ``consensus.redetect``, the head to score re-detected boxes; with
-    ``consensus.expansion``, a second scoring pass with the chosen place's views)."""
+    ``consensus.expansion``, a second scoring pass with the chosen place's views; with
+    ``consensus.presence`` ``classifier``, the classifier of the object at the crop's place)."""
     read = functools.partial(dataset.frames.read, clip_uid)
     truth = functools.partial(true_depth_context, dataset.manifest, clip_uid, query)
     depth, reader = query_depth(config.localization, poses, read, models.depth, truth)
     vc = query.visual_crop
-    scorer = expander = None
-    if config.consensus.redetect or config.consensus.expansion:
+    scorer = expander = learner = None
+    learns = config.consensus.presence == "classifier" and config.consensus.crop_colour > 0
+    if config.consensus.redetect or config.consensus.expansion or learns:
         # the visual crop as the scoring pass prepared it (none when it cannot be searched)
         prepared = prepare_query(models.retrieval, dataset.frames, query)
+        if prepared.crop is not None and learns:
+            learner = place_learner(models.retrieval, read, prepared.scale)
         if prepared.crop is not None and config.consensus.redetect:
             scorer = box_scorer(models.retrieval, prepared.crop, read, prepared.scale)
         if prepared.crop is not None and config.consensus.expansion:
@@ -391,6 +396,7 @@ def decide_query(
         agreement=_crop_colours(dataset, clip_uid, query, config.consensus.appearance_bins)
         if config.consensus.appearance > 0 or config.consensus.crop_colour > 0
         else None,
+        learn=learner,
     )
 
 

@@ -26,7 +26,7 @@ def test_the_tables_have_the_papers_rows():
 
 def test_the_decision_table_adds_one_part_at_a_time():
     rows = list(_rows("decision").values())
-    assert [c.decides_by_clip for c in rows] == [False] + [True] * 10
+    assert [c.decides_by_clip for c in rows] == [False] + [True] * 11
     assert [c.consensus.crop_radius > 0 for c in rows[1:4]] == [False, False, True]
     assert [c.consensus.crop_colour > 0 for c in rows[1:4]] == [False, False, True]
     assert [c.consensus.recency for c in rows[1:3]] == [1.0, PipelineConfig().consensus.recency]
@@ -36,21 +36,23 @@ def test_the_decision_table_adds_one_part_at_a_time():
     def switched(**kw):
         return dataclasses.replace(default, consensus=dataclasses.replace(default.consensus, **kw))
 
-    # then one part of the default switched each: the colour weights, the colour check of the
-    # crop's place, the support of the best few frames, the place as the answer,
-    # triangulation, query expansion, the crop view
+    # then one part of the default switched each: the colour weights, the check of the crop's
+    # place (off, or by its colours alone), the support of the best few frames, the place as
+    # the answer, triangulation, query expansion, the crop view
     assert default.consensus.appearance > 0 and rows[4] == switched(appearance=0.0)
     assert default.consensus.crop_colour > 0 and rows[5] == switched(crop_colour=0.0)
-    assert default.consensus.support_views > 0 and rows[6] == switched(support_views=0)
+    assert default.consensus.presence == "classifier"
+    assert rows[6] == switched(presence="colour")
+    assert default.consensus.support_views > 0 and rows[7] == switched(support_views=0)
     views = dataclasses.replace(default.localization, place="fallback")
     assert default.localization.place == "answer"
-    assert rows[7] == dataclasses.replace(default, localization=views)
-    assert rows[8] == switched(triangulate=not default.consensus.triangulate)
-    assert rows[9].consensus.expansion != default.consensus.expansion
-    assert rows[9].scoring_settings.proposals == rows[9].consensus.expansion
+    assert rows[8] == dataclasses.replace(default, localization=views)
+    assert rows[9] == switched(triangulate=not default.consensus.triangulate)
+    assert rows[10].consensus.expansion != default.consensus.expansion
+    assert rows[10].scoring_settings.proposals == rows[10].consensus.expansion
     # and the proposals scored by the crop view (the default scores by the frame view)
     assert default.scoring.crop_view == 0
-    assert rows[10] == dataclasses.replace(
+    assert rows[11] == dataclasses.replace(
         default, scoring=dataclasses.replace(default.scoring, crop_view=CROP_VIEW)
     )
 

@@ -33,6 +33,9 @@ from scipy.spatial import cKDTree
 
 from egoloc.errors import InputError
 
+PRESENCE_TESTS = ("colour", "classifier")
+"""How a view of the crop's place is judged (:attr:`ConsensusConfig.presence`)."""
+
 
 @dataclass(frozen=True)
 class ConsensusConfig:
@@ -97,6 +100,21 @@ class ConsensusConfig:
             place is the answer even when no candidate cluster formed there (a short track of
             small boxes); with most of them not, the object was put there after the query
             frame, and no cluster there is chosen (0: the crop's place is not checked).
+        presence: how a view of the crop's place before the query frame is judged:
+            ``classifier``, by a classifier of the object against its surroundings learnt
+            from the views of the place around the crop's frame
+            (:mod:`egoloc.retrieval.presence`; the colour test where it cannot be made), or
+            ``colour``, by ``crop_colour`` alone. On a small box the head and the colours
+            describe mostly the surroundings, which do not change when the object is put there
+            later; the classifier is taught the object apart from them.
+        presence_window: the classifier's reference views: the place's box in the posed
+            frames from the query frame on and within this many frames of the crop's frame,
+            in the unbroken run around it whose frames see the place.
+        presence_views: the searched frames seeing the place that the classifier judges, at
+            most (spread over the search window).
+        presence_seen: the object was at the place when at least this fraction of those views
+            show it (a probability of at least one half).
+        presence_min_views: with fewer searched views than this the colour test judges.
         fuse_iou: a response frame's box is the score-weighted mean of the chosen place's
             boxes in that frame that overlap its best-scoring one by at least this IoU
             (:func:`egoloc.stages.consensus.fuse_boxes`; 1: the best box alone). A frame often
@@ -130,6 +148,11 @@ class ConsensusConfig:
     appearance_bins: int = 8
     support_views: int = 2
     crop_colour: float = 0.5
+    presence: Literal["colour", "classifier"] = "classifier"
+    presence_window: int = 20
+    presence_views: int = 24
+    presence_seen: float = 0.1
+    presence_min_views: int = 3
     fuse_iou: float = 1.0
 
     def __post_init__(self) -> None:
@@ -155,6 +178,11 @@ class ConsensusConfig:
             "appearance_bins": 1 <= self.appearance_bins <= 256,
             "support_views": self.support_views >= 0,
             "crop_colour": 0 <= self.crop_colour <= 1,
+            "presence": self.presence in PRESENCE_TESTS,
+            "presence_window": self.presence_window >= 0,
+            "presence_views": self.presence_views >= 1,
+            "presence_seen": 0 <= self.presence_seen <= 1,
+            "presence_min_views": self.presence_min_views >= 1,
             "fuse_iou": 0 < self.fuse_iou <= 1,
         }
         expected = {
@@ -179,6 +207,11 @@ class ConsensusConfig:
             "appearance_bins": "an integer in [1, 256]",
             "support_views": "an integer >= 0",
             "crop_colour": "a number in [0, 1]",
+            "presence": " or ".join(PRESENCE_TESTS),
+            "presence_window": "an integer >= 0",
+            "presence_views": "an integer >= 1",
+            "presence_seen": "a number in [0, 1]",
+            "presence_min_views": "an integer >= 1",
             "fuse_iou": "a number in (0, 1]",
         }
         for name, ok in checks.items():

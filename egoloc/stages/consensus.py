@@ -23,9 +23,14 @@ of it is preferred. With ``crop_colour`` that place is first checked in the fram
 query frame: where most of its views there agree in colour with the crop (against its views from
 the crop's frame on), it is the answer even without a cluster (the short track of a small
 object); where they do not, the object was put there after the query frame and nothing gathered
-there is chosen. The crop never gives the answer itself: the answer's point always comes from
-the sightings before the query frame, and an object moved after the query frame has no such
-sighting near the crop.
+there is chosen. With ``presence`` ``classifier`` (the default) those views are judged instead
+by a classifier of the object against its surroundings, learnt per query from the place's views
+around the crop's frame (:mod:`egoloc.retrieval.presence`): on a small box the colours and the
+head describe mostly the surroundings, which stay the same when the object is put there later.
+It judges where the place has ``presence_min_views`` searched views, and the object was there
+when ``presence_seen`` of them show it. The crop never gives the answer itself: the answer's
+point always comes from the sightings before the query frame, and an object moved after the
+query frame has no such sighting near the crop.
 
 With ``expansion``, the chosen place's confident views (those that look like the crop and
 whose 3D point lies at the chosen place: a look-alike elsewhere is refused) become extra visual
@@ -66,6 +71,7 @@ from egoloc.geometry.sfm.record import ClipPoses
 from egoloc.geometry.triangulate import group_sightings
 from egoloc.retrieval.appearance import BoxAgreement
 from egoloc.retrieval.expansion import Expander
+from egoloc.retrieval.presence import PlaceLearner
 from egoloc.retrieval.result import QueryResponse, SelectedFrame, box4
 
 log = logging.getLogger("egoloc.consensus")
@@ -76,8 +82,9 @@ BoxScorer = Callable[[list[int], list[np.ndarray]], list[float]]
 Rule = Literal["crop_cluster", "crop_place", "recent"]
 """Which rule of the decision gave its answer: ``crop_cluster``, the supported hypothesis
 nearest the lifted visual crop (within ``crop_radius``); ``crop_place``, the crop's place
-itself, seen in the searched frames before the query frame (by its colours or re-detection)
-with no cluster there; ``recent``, the most recent of the well-supported hypotheses
+itself, seen in the searched frames before the query frame (by its colours, the classifier
+of :mod:`egoloc.retrieval.presence` or re-detection) with no cluster there; ``recent``, the
+most recent of the well-supported hypotheses
 (:func:`egoloc.geometry.consensus.choose_hypothesis`), the only rule without a crop frame.
 An object carried after the query frame makes the first two answer with the place it was put
 at later, so :mod:`egoloc.diagnostics` counts each rule's answers apart."""
@@ -425,6 +432,52 @@ def _crop_place_colours(
     return True, _place_hypothesis(response, anchor[0], tries, boxes, before, seen)
 
 
+def _crop_place_learnt(
+    response: QueryResponse,
+    anchor: tuple[np.ndarray, np.ndarray],
+    crop: tuple[int, np.ndarray],
+    poses: ClipPoses,
+    config: ConsensusConfig,
+    learn: PlaceLearner,
+) -> tuple[bool, tuple[Hypothesis, dict[int, np.ndarray]] | None] | None:
+    """:func:`_crop_place_colours`' question answered by a classifier of the object against
+    its surroundings (:mod:`egoloc.retrieval.presence`), learnt from the crop's box in its own
+    frame and the place's box in the unbroken run of frames around it that see the place
+    (from the query frame on, within ``presence_window`` frames). Up to ``presence_views``
+    searched views of the place are judged; the object was there when at least
+    ``presence_seen`` of them show it.
+
+    Returns:
+        ``(looked, place)`` as :func:`_crop_place_colours`; ``None`` when the test cannot be
+        made (fewer than ``presence_min_views`` searched views, or nothing to learn from).
+    """
+    tries, boxes = _crop_place_views(response.frames, anchor, poses, config.presence_views)
+    if len(tries) < config.presence_min_views:
+        return None
+    crop_frame = int(crop[0])
+    ref_frames, ref_boxes = [crop_frame], [np.asarray(crop[1], dtype=np.float64)]
+    clip_frames = set(poses.frame_numbers.tolist())
+    for step in (1, -1):
+        frame = crop_frame + step
+        while (
+            frame in clip_frames
+            and frame >= response.query_frame
+            and abs(frame - crop_frame) <= config.presence_window
+            and (box := _project_box(poses, frame, *anchor)) is not None
+        ):
+            ref_frames.append(frame)
+            ref_boxes.append(box)
+            frame += step
+    score = learn(ref_frames, ref_boxes)
+    if score is None:
+        return None
+    p = score(tries, boxes)
+    seen = p >= 0.5
+    if not seen.any() or seen.mean() < config.presence_seen:
+        return True, None
+    return True, _place_hypothesis(response, anchor[0], tries, boxes, p, seen)
+
+
 def empty_views(
     hypothesis: Hypothesis, response: QueryResponse, poses: ClipPoses, min_score: float
 ) -> int:
@@ -598,6 +651,7 @@ def decide(
     score_boxes: BoxScorer | None = None,
     expand: Expander | None = None,
     agreement: BoxAgreement | None = None,
+    learn: PlaceLearner | None = None,
 ) -> ClipDecision:
     """The clip-level decision for one query.
 
@@ -616,7 +670,9 @@ def decide(
         expand: the second scoring pass with the chosen place's views as extra queries
             (:func:`egoloc.retrieval.expansion.query_expander`), for ``config.expansion``.
         agreement: the colour agreement of boxes with the visual crop, for
-            ``config.appearance`` (:func:`lift_candidates`).
+            ``config.appearance`` (:func:`lift_candidates`) and ``config.crop_colour``.
+        learn: the classifier of the object learnt from views of the crop's place, for
+            ``config.presence`` (:func:`egoloc.retrieval.presence.place_learner`).
 
     Returns:
         The decision; its ``response`` has ``strategy="consensus"`` and the selected frames
@@ -638,6 +694,7 @@ def decide(
         read_image=read_image,
         score_boxes=score_boxes,
         agreement=agreement,
+        learn=learn,
     )
     decision = once(response)
     if not config.expansion or expand is None or decision.chosen is None:
@@ -698,6 +755,7 @@ def _decide_once(
     read_image: Callable[[int], np.ndarray] | None,
     score_boxes: BoxScorer | None,
     agreement: BoxAgreement | None,
+    learn: PlaceLearner | None,
 ) -> ClipDecision:
     """One decision on one set of scores (:func:`decide`'s arguments; distances in the
     poses' units)."""
@@ -715,11 +773,18 @@ def _decide_once(
     anchor = None if lifted_crop is None else lifted_crop[0]
     chosen = _prefer_crop(hyps, anchor, config)
     candidates = hyps
-    if lifted_crop is not None and agreement is not None and config.crop_colour > 0:
+    checked = None
+    if lifted_crop is not None and config.crop_colour > 0:
         assert crop is not None  # lifted
-        looked, place = _crop_place_colours(
-            response, lifted_crop, int(crop[0]), poses, config, agreement
-        )
+        if config.presence == "classifier" and learn is not None:
+            checked = _crop_place_learnt(response, lifted_crop, crop, poses, config, learn)
+        if checked is None and agreement is not None:
+            checked = _crop_place_colours(
+                response, lifted_crop, int(crop[0]), poses, config, agreement
+            )
+    if checked is not None:
+        assert lifted_crop is not None  # checked
+        looked, place = checked
         if looked and place is None:
             # the crop's place was seen without the object before the query frame: it was
             # put there later, and what gathers there is something else

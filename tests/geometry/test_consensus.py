@@ -107,3 +107,7 @@ def test_bad_input():
         ConsensusConfig(bandwidth=0)
     with pytest.raises(InputError, match="recency"):
         ConsensusConfig(recency=0)
+    with pytest.raises(InputError, match="presence: expected colour or classifier"):
+        ConsensusConfig(presence="head")  # type: ignore[arg-type]
+    with pytest.raises(InputError, match="presence_seen: expected a number in"):
+        ConsensusConfig(presence_seen=1.5)

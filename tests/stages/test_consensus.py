@@ -26,10 +26,10 @@ DECOY = np.array([-1.0, 1.5, 0.9])
 FRAMES = 12  # frames 0..10 are searched (query frame 11); frame 11 is the crop's
 
 
-def _poses() -> ClipPoses:
-    poses = ClipPoses.unposed(np.arange(FRAMES), CAM)
+def _poses(n: int = FRAMES) -> ClipPoses:
+    poses = ClipPoses.unposed(np.arange(n), CAM)
     target = (OBJECT + DECOY) / 2
-    for f in range(FRAMES):
+    for f in range(n):
         a = -0.5 + f / FRAMES  # a walk along an arc in front of both
         eye = target + np.array([4 * np.sin(a), -4 * np.cos(a), 0.8])
         poses.T_world_cam[f] = look_at(eye, target)
@@ -411,6 +411,91 @@ def test_the_crop_place_is_checked_in_colour_before_the_query_frame():
     short.source[:-1], short.model_id[:-1], short.sim3 = "mapper", 0, Sim3.identity()
     d = decide(response, short, depth, conf, crop=crop, agreement=_colours(poses, range(12)))
     assert d.anchor is None and [s.frame for s in d.response.selected] == list(range(8))
+
+
+def _learner(poses: ClipPoses, present, calls: list):
+    """A classifier of the object learnt from views of the crop's place: 0.9 for a box holding
+    the object in a frame where it is there (``present``), 0.1 for any other box; each call's
+    reference views go to ``calls``."""
+
+    def learn(frames, boxes):
+        calls.append((list(frames), [np.asarray(b) for b in boxes]))
+
+        def score(frames, boxes):
+            seen = []
+            for f, b in zip(frames, boxes, strict=True):
+                pc = (np.linalg.inv(poses.T_world_cam[f]) @ np.r_[OBJECT, 1.0])[:3]
+                u, v = CAM.project(pc)
+                seen.append(f in present and b[0] <= u <= b[2] and b[1] <= v <= b[3])
+            return np.where(seen, 0.9, 0.1)
+
+        return score
+
+    return learn
+
+
+def test_the_crop_place_is_judged_by_the_learnt_classifier_where_it_has_views():
+    poses = _poses()
+    response = _response(poses, {f: [(DECOY, 0.4)] for f in range(0, 8)})  # no box on the object
+    crop = (FRAMES - 1, _box(poses, FRAMES - 1, OBJECT))
+    conf = ConsensusConfig(appearance=2, crop_colour=0.55)  # presence: the classifier
+    depth, colours = PointDepth(poses), _colours(poses, range(12))
+    # the colours of the place match before the query frame, but the classifier sees the
+    # object only in the crop's frame: it was put there later, the decoy is the answer
+    calls: list = []
+    d = decide(response, poses, depth, conf, crop=crop, agreement=colours,
+               learn=_learner(poses, {FRAMES - 1}, calls))  # fmt: skip
+    assert [s.frame for s in d.response.selected] == list(range(8)) and d.rule == "recent"
+    (frames, boxes), = calls  # fmt: skip
+    assert frames == [FRAMES - 1]  # the crop's own frame; the one before it is searched
+    np.testing.assert_allclose(boxes[0], crop[1])
+    # seen in 2 of the 11 searched views (presence_seen 0.1): the place is the answer
+    d = decide(response, poses, depth, conf, crop=crop, agreement=colours,
+               learn=_learner(poses, {3, 4, FRAMES - 1}, calls))  # fmt: skip
+    assert d.rule == "crop_place" and [s.frame for s in d.response.selected] == [3, 4]
+    np.testing.assert_allclose(d.response.place, OBJECT, atol=1e-6)
+    stricter = dataclasses.replace(conf, presence_seen=0.3)
+    d = decide(response, poses, depth, stricter, crop=crop, agreement=colours,
+               learn=_learner(poses, {3, 4, FRAMES - 1}, calls))  # fmt: skip
+    assert d.rule == "recent"
+    # the colour test judges with presence "colour", with too few searched views of the place
+    # for the classifier, or when it has nothing to learn from
+    calls.clear()
+    for other, learn in (
+        (dataclasses.replace(conf, presence="colour"), _learner(poses, set(), calls)),
+        (dataclasses.replace(conf, presence_min_views=12), _learner(poses, set(), calls)),
+        (conf, lambda frames, boxes: None),
+    ):
+        d = decide(response, poses, depth, other, crop=crop, agreement=colours, learn=learn)
+        assert d.rule == "crop_place" and [s.frame for s in d.response.selected] == list(range(11))
+    assert calls == []
+    # crop_colour 0: the crop's place is not checked at all
+    off = dataclasses.replace(conf, crop_colour=0.0)
+    d = decide(response, poses, depth, off, crop=crop, agreement=colours,
+               learn=_learner(poses, set(), calls))  # fmt: skip
+    assert calls == [] and d.rule == "recent"
+
+
+def test_the_classifier_learns_from_the_unbroken_run_of_views_around_the_crop_frame():
+    poses = _poses(16)  # query frame 11; frames 11..15 are after the search window
+    unposed = 15
+    poses.source[unposed] = "none"
+    response = _response(poses, {f: [(DECOY, 0.4)] for f in range(0, 8)})
+    crop = (13, _box(poses, 13, OBJECT))
+    conf = ConsensusConfig(appearance=2, crop_colour=0.55)
+    calls: list = []
+    decide(response, poses, PointDepth(poses), conf, crop=crop, agreement=_colours(poses, []),
+           learn=_learner(poses, set(), calls))  # fmt: skip
+    (frames, boxes), = calls  # fmt: skip
+    assert frames == [13, 14, 12, 11]  # not the unposed 15, nor the searched 10
+    for f, b in zip(frames[1:], boxes[1:], strict=True):
+        true = _box(poses, f, OBJECT)
+        np.testing.assert_allclose((b[:2] + b[2:]) / 2, (true[:2] + true[2:]) / 2, atol=1e-6)
+    calls.clear()
+    narrow = dataclasses.replace(conf, presence_window=1)
+    decide(response, poses, PointDepth(poses), narrow, crop=crop, agreement=_colours(poses, []),
+           learn=_learner(poses, set(), calls))  # fmt: skip
+    assert calls[0][0] == [13, 14, 12]
 
 
 def test_the_decided_place_is_the_answer_or_the_fallback_of_views_without_depth():
