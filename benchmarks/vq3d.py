@@ -5,8 +5,8 @@ what poses, depth and aggregation reach on their own), and one row per part of t
 decision (``per_frame``: the peak windows it replaces; ``consensus``: the 3D consensus without
 the visual crop's place; ``default`` adds it; ``no_appearance``: the candidates weighed by
 the head's score alone, not its colour agreement with the crop; ``no_crop_colour``: the crop's
-place not checked before the query frame; ``presence_colour``: checked by its colours alone,
-not by the classifier of the object learnt from the clip (:mod:`egoloc.retrieval.presence`);
+place not checked before the query frame; ``presence_classifier``: checked by a classifier of
+the object learnt from the clip instead of its colours (:mod:`egoloc.retrieval.presence`);
 ``support_all``: a place's support summed
 over all its frames, not its best few; ``views_point``: the response views back-projected for
 the answer instead of the decided place; ``no_triangulate``/``triangulate`` and
@@ -131,15 +131,15 @@ def main(argv: list[str] | None = None) -> int:
             consensus=dataclasses.replace(default.consensus, crop_radius=0.0, crop_colour=0.0),
         ),
         # the colour parts: the candidates weighed by the head alone, the crop's place not
-        # checked (or checked in colour alone), a place's support summed over all its frames
+        # checked (or checked by the classifier), a place's support summed over all its frames
         "no_appearance": dataclasses.replace(
             default, consensus=dataclasses.replace(decided, appearance=0.0)
         ),
         "no_crop_colour": dataclasses.replace(
             default, consensus=dataclasses.replace(decided, crop_colour=0.0)
         ),
-        "presence_colour": dataclasses.replace(
-            default, consensus=dataclasses.replace(decided, presence="colour")
+        "presence_classifier": dataclasses.replace(
+            default, consensus=dataclasses.replace(decided, presence="classifier")
         ),
         "support_all": dataclasses.replace(
             default, consensus=dataclasses.replace(decided, support_views=0)

@@ -35,9 +35,9 @@ pipeline:
     support_views: 2    # a place is chosen by its best 2 frame scores, not their sum over all
     crop_colour: 0.5    # the crop's place counts as seen before the query frame when its views
                         # there agree in colour >= 0.5 x as well as those after the crop's frame
-    presence: classifier  # ... or, where it has 3 views, when >= 10% of 24 of them show the
-    presence_seen: 0.1    # object to a classifier of it learnt from the views of the crop's
-                          # place around its frame (egoloc/retrieval/presence.py)
+    presence: colour    # (classifier: where it has 3 views, when >= 10% of 24 of them show
+                        # the object to a classifier of it learnt from the views of the crop's
+                        # place around its frame, egoloc/retrieval/presence.py)
     fuse_iou: 1.0       # a response frame's box: its best one (< 1: the score-weighted mean of
                         # the place's boxes there overlapping the best by at least that IoU)
   localization:

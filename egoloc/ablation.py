@@ -133,8 +133,8 @@ TABLES: dict[str, list[tuple[str, Variant]]] = {
             _consensus(crop_colour=0.0),
         ),
         (
-            "default, the crop's place judged by colour alone (no classifier)",
-            _consensus(presence="colour"),
+            "default, the crop's place judged by a classifier of the object learnt from the clip",
+            _consensus(presence="classifier"),
         ),
         ("default, support summed over all frames", _consensus(support_views=0)),
         ("default, the response views back-projected (place: fallback)", _loc(place="fallback")),

@@ -37,12 +37,12 @@ def test_the_decision_table_adds_one_part_at_a_time():
         return dataclasses.replace(default, consensus=dataclasses.replace(default.consensus, **kw))
 
     # then one part of the default switched each: the colour weights, the check of the crop's
-    # place (off, or by its colours alone), the support of the best few frames, the place as
+    # place (off, or by the classifier), the support of the best few frames, the place as
     # the answer, triangulation, query expansion, the crop view
     assert default.consensus.appearance > 0 and rows[4] == switched(appearance=0.0)
     assert default.consensus.crop_colour > 0 and rows[5] == switched(crop_colour=0.0)
-    assert default.consensus.presence == "classifier"
-    assert rows[6] == switched(presence="colour")
+    assert default.consensus.presence == "colour"
+    assert rows[6] == switched(presence="classifier")
     assert default.consensus.support_views > 0 and rows[7] == switched(support_views=0)
     views = dataclasses.replace(default.localization, place="fallback")
     assert default.localization.place == "answer"

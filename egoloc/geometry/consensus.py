@@ -106,7 +106,11 @@ class ConsensusConfig:
             (:mod:`egoloc.retrieval.presence`; the colour test where it cannot be made), or
             ``colour``, by ``crop_colour`` alone. On a small box the head and the colours
             describe mostly the surroundings, which do not change when the object is put there
-            later; the classifier is taught the object apart from them.
+            later; the classifier is taught the object apart from them. It tells the objects
+            put there later better, but the decision's next place is then often wrong too: its
+            answers were better on two worlds of four and worse on one and on the embedded
+            default, and it costs a detector pass per view, so it is not the default
+            (``egoloc/assets/README.md``).
         presence_window: the classifier's reference views: the place's box in the posed
             frames from the query frame on and within this many frames of the crop's frame,
             in the unbroken run around it whose frames see the place.
@@ -148,7 +152,7 @@ class ConsensusConfig:
     appearance_bins: int = 8
     support_views: int = 2
     crop_colour: float = 0.5
-    presence: Literal["colour", "classifier"] = "classifier"
+    presence: Literal["colour", "classifier"] = "colour"
     presence_window: int = 20
     presence_views: int = 24
     presence_seen: float = 0.1

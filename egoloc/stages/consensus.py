@@ -23,7 +23,7 @@ of it is preferred. With ``crop_colour`` that place is first checked in the fram
 query frame: where most of its views there agree in colour with the crop (against its views from
 the crop's frame on), it is the answer even without a cluster (the short track of a small
 object); where they do not, the object was put there after the query frame and nothing gathered
-there is chosen. With ``presence`` ``classifier`` (the default) those views are judged instead
+there is chosen. With ``presence`` ``classifier`` those views are judged instead
 by a classifier of the object against its surroundings, learnt per query from the place's views
 around the crop's frame (:mod:`egoloc.retrieval.presence`): on a small box the colours and the
 head describe mostly the surroundings, which stay the same when the object is put there later.

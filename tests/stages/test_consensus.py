@@ -438,7 +438,7 @@ def test_the_crop_place_is_judged_by_the_learnt_classifier_where_it_has_views():
     poses = _poses()
     response = _response(poses, {f: [(DECOY, 0.4)] for f in range(0, 8)})  # no box on the object
     crop = (FRAMES - 1, _box(poses, FRAMES - 1, OBJECT))
-    conf = ConsensusConfig(appearance=2, crop_colour=0.55)  # presence: the classifier
+    conf = ConsensusConfig(appearance=2, crop_colour=0.55, presence="classifier")
     depth, colours = PointDepth(poses), _colours(poses, range(12))
     # the colours of the place match before the query frame, but the classifier sees the
     # object only in the crop's frame: it was put there later, the decoy is the answer
@@ -482,7 +482,7 @@ def test_the_classifier_learns_from_the_unbroken_run_of_views_around_the_crop_fr
     poses.source[unposed] = "none"
     response = _response(poses, {f: [(DECOY, 0.4)] for f in range(0, 8)})
     crop = (13, _box(poses, 13, OBJECT))
-    conf = ConsensusConfig(appearance=2, crop_colour=0.55)
+    conf = ConsensusConfig(appearance=2, crop_colour=0.55, presence="classifier")
     calls: list = []
     decide(response, poses, PointDepth(poses), conf, crop=crop, agreement=_colours(poses, []),
            learn=_learner(poses, set(), calls))  # fmt: skip
