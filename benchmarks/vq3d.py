@@ -7,14 +7,14 @@ the visual crop's place; ``default`` adds it; ``no_appearance``: the candidates 
 the head's score alone, not its colour agreement with the crop; ``no_crop_colour``: the crop's
 place not checked before the query frame; ``presence_classifier``: checked by a classifier of
 the object learnt from the clip instead of its colours (:mod:`egoloc.retrieval.presence`);
-``support_all``: a place's support summed
-over all its frames, not its best few; ``views_point``: the response views back-projected for
-the answer instead of the decided place; ``no_triangulate``/``triangulate`` and
-``expansion``/``no_expansion``: the default with the triangulation of depthless candidates, or
-the clip as extra queries, switched; ``crop_view``: each query's best proposals scored again
-by the crop view, :attr:`egoloc.retrieval.scoring.ScoringConfig.crop_view`).
-``decision_s_per_clip`` gives each row's decision time: the cost of the expansion's second
-pass.
+``support_all``: a place's support summed over all its frames, not its best few;
+``views_point``: the response views back-projected for the answer instead of the decided place;
+``no_triangulate``/``triangulate`` and ``expansion``/``no_expansion``: the default with the
+triangulation of depthless candidates, or the clip as extra queries, switched; ``crop_view``:
+each query's best proposals scored again by the crop view,
+:attr:`egoloc.retrieval.scoring.ScoringConfig.crop_view`). ``decision_s_per_clip`` gives each
+row's decision time: the cost of the expansion's second pass and of the classifier's detector
+passes.
 
 Per configuration the JSON also has, from the world's truth (:mod:`egoloc.diagnostics`): the
 median L2 and the answers over 1 m (``median_l2``, ``over_1m``), the queries in each failure
