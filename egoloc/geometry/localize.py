@@ -81,6 +81,23 @@ def box_center(xyxy: ArrayLike) -> np.ndarray:
     return (xyxy[..., :2] + xyxy[..., 2:]) / 2.0
 
 
+def box_extent(xyxy: ArrayLike, depth: ArrayLike, focal: ArrayLike) -> np.ndarray:
+    """What boxes span in world units at their depths: the sides times depth over focal length
+    (the inverse of projecting an extent at that depth).
+
+    Args:
+        xyxy: boxes ``x1, y1, x2, y2`` in pixels, shape ``(..., 4)``.
+        depth: their camera z-depths, shape ``(...)``.
+        focal: focal lengths ``(fx, fy)`` in pixels, shape ``(2,)``.
+
+    Returns:
+        ``(width, height)`` in the depth's units, shape ``(..., 2)``.
+    """
+    xyxy = as_array(xyxy, (4,), "xyxy")
+    depth = np.asarray(depth, dtype=np.float64)
+    return (xyxy[..., 2:] - xyxy[..., :2]) * depth[..., None] / np.asarray(focal, dtype=np.float64)
+
+
 def _reprojection(
     points: np.ndarray, pixels: np.ndarray, camera: Camera, T_cam_world: np.ndarray
 ) -> np.ndarray:

@@ -65,7 +65,7 @@ from egoloc.geometry.consensus import (
     last_run,
 )
 from egoloc.geometry.depth import DepthSource, point_depths
-from egoloc.geometry.localize import backproject, box_center
+from egoloc.geometry.localize import backproject, box_center, box_extent
 from egoloc.geometry.pose import invert_pose, transform_points
 from egoloc.geometry.sfm.record import ClipPoses
 from egoloc.geometry.triangulate import group_sightings
@@ -296,7 +296,7 @@ def lift_crop(
     est = depth.object_depth(int(frame), box, None)
     if est is None or not np.isfinite(est.depth) or est.depth <= 0:
         return None
-    extent = (box[2:] - box[:2]) * est.depth / poses.camera.focal
+    extent = box_extent(box, est.depth, poses.camera.focal)
     return backproject(box_center(box), est.depth, poses.camera, T), extent
 
 
@@ -581,9 +581,7 @@ def _redetect(
     camera = poses.camera
     assert camera is not None
     run = [s.frame for s in response.selected]
-    # the object's extent in world units: box sides times depth over focal length
-    sides = (lifted.boxes[members, 2:] - lifted.boxes[members, :2]) * lifted.depths[members, None]
-    extent = np.median(sides, axis=0) / camera.focal
+    extent = np.median(box_extent(lifted.boxes[members], lifted.depths[members], camera.focal), 0)
     searched = response.frames
     near = searched[
         (searched >= run[0] - config.redetect_window)

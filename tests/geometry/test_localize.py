@@ -6,7 +6,13 @@ import numpy as np
 import pytest
 
 from egoloc.geometry.camera import Camera
-from egoloc.geometry.localize import backproject, box_center, to_camera_frame, triangulate
+from egoloc.geometry.localize import (
+    backproject,
+    box_center,
+    box_extent,
+    to_camera_frame,
+    triangulate,
+)
 from egoloc.geometry.pose import (
     invert_pose,
     look_at,
@@ -66,6 +72,23 @@ def test_box_center() -> None:
     assert box_center(np.zeros((2, 5, 4))).shape == (2, 5, 2)
     with pytest.raises(ValueError, match="xyxy"):
         box_center([1.0, 2.0, 3.0])
+
+
+def test_box_extent_hand_computed_and_the_inverse_of_projecting_an_extent() -> None:
+    # 20 x 10 px at depth 2 with focal lengths (500, 250): 20 * 2 / 500 = 0.08 wide,
+    # 10 * 2 / 250 = 0.08 tall
+    np.testing.assert_allclose(
+        box_extent([0.0, 0.0, 20.0, 10.0], 2.0, [500.0, 250.0]), [0.08, 0.08]
+    )
+    # the extent of a world-size (w, h) projected at depth z is its box: sides (w, h) f / z
+    rng = np.random.default_rng(1)
+    extent, depth = rng.uniform(0.05, 0.5, (30, 2)), rng.uniform(0.5, 6.0, 30)
+    centre = rng.uniform(100, 300, (30, 2))
+    half = extent * PINHOLE.focal / depth[:, None] / 2
+    boxes = np.concatenate([centre - half, centre + half], axis=1)
+    np.testing.assert_allclose(box_extent(boxes, depth, PINHOLE.focal), extent, rtol=1e-12)
+    with pytest.raises(ValueError, match="xyxy"):
+        box_extent([1.0, 2.0, 3.0], 1.0, PINHOLE.focal)
 
 
 def test_triangulate_known_point_from_three_views() -> None:
