@@ -184,7 +184,8 @@ def lift_candidates(
         agreement: the candidates' colour agreement with the visual crop
             (:func:`egoloc.retrieval.appearance.crop_agreement`); with ``config.appearance``
             above 0, a lifted candidate's score is the head's times the agreement to that power
-            (``min_score`` still applies to the head's).
+            (``min_score`` still applies to the head's); one whose colours agree with nothing
+            (score 0) is not lifted: it would add a frame to a place without adding support.
 
     Returns:
         The lifted candidates (those without a depth at the point triangulated from the
@@ -211,6 +212,8 @@ def lift_candidates(
         if agreement is not None and config.appearance > 0:
             weights = weights * agreement(frame, boxes[j, kept]) ** config.appearance
         for c, weight in zip(kept.tolist(), weights.tolist(), strict=True):
+            if weight <= 0:
+                continue
             est = depth.object_depth(frame, boxes[j, c], image)
             if est is None or not np.isfinite(est.depth) or est.depth <= 0:
                 depthless.append((frame, boxes[j, c], weight, T))

@@ -364,6 +364,22 @@ def test_colour_agreement_weighs_the_candidates_so_the_place_of_the_crop_colours
     np.testing.assert_allclose(lifted.scores, 0.25 * 0.09, atol=1e-6)
 
 
+def test_a_candidate_whose_colours_agree_with_nothing_is_not_lifted():
+    # frame 4 sees the object with colours that agree with nothing (weight 0): lifted, it would
+    # join the chosen place's last run and leave fuse_boxes no weight to average its box with
+    poses = _poses()
+    response = _response(poses, {f: [(OBJECT, 0.5)] for f in range(5)})
+
+    def agreement(frame, boxes):
+        return np.full(len(boxes), 0.0 if frame == 4 else 0.9)
+
+    d = decide(response, _poses(), PointDepth(poses), ConsensusConfig(appearance=2),
+               agreement=agreement)  # fmt: skip
+    assert d.lifted.considered == 5 and sorted(d.lifted.frames.tolist()) == [0, 1, 2, 3]
+    assert [s.frame for s in d.response.selected] == [0, 1, 2, 3]
+    assert all(np.isfinite(s.box).all() for s in d.response.selected)
+
+
 def test_the_support_of_a_few_agreeing_views_beats_many_weak_ones():
     poses = _poses()
     sightings = {f: [(DECOY, 0.25)] for f in range(0, 10)}  # in view all along, weakly
