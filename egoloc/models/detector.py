@@ -25,6 +25,12 @@ path and the URL); ``"asset:NAME"`` is a file shipped in ``egoloc/assets``; any 
 checkpoint path, either a plain state dict (torchvision's layout: ``backbone.*``, ``rpn.*``;
 other keys such as ``roi_heads.*`` are ignored) or a project detector checkpoint written by
 :func:`save_detector_checkpoint`; ``None`` means random initialisation (tests only).
+
+Two fingerprints name the weights: :attr:`FrozenDetector.fingerprint`, the file's digest
+(what the proposals, and so every score cache, depend on), and
+:attr:`FrozenDetector.features_fingerprint`, a digest of the backbone and FPN alone (what the
+p3 features, and so a head trained on them, depend on): a detector whose RPN alone was trained
+again keeps the second one.
 """
 
 from __future__ import annotations
@@ -443,6 +449,15 @@ def save_detector_checkpoint(
     return out
 
 
+def features_fingerprint(net: ProposalNet) -> str:
+    """A digest of the backbone's and FPN's weights as loaded (float32), not the RPN's."""
+    digest = hashlib.sha256()
+    for name, tensor in sorted(net.backbone.state_dict().items()):
+        digest.update(name.encode())
+        digest.update(tensor.detach().float().cpu().contiguous().numpy().tobytes())
+    return digest.hexdigest()
+
+
 def _check_images(images: list[Tensor]) -> None:
     for i, image in enumerate(images):
         if image.ndim != 3 or image.shape[0] != 3 or not image.is_floating_point():
@@ -464,6 +479,9 @@ class FrozenDetector(nn.Module):
         self.config = config
         self.net = ProposalNet(config)
         self.fingerprint = load_detector_weights(self.net, config.weights)
+        self.features_fingerprint = (
+            "random" if self.fingerprint == "random" else features_fingerprint(self.net)
+        )
         self.net.requires_grad_(False)
         self.train(False)
 

@@ -16,7 +16,11 @@ Training: random square crops of the frames at their native scale (the internal 
 skipped: at inference a 480x360 frame is not resized either), horizontal flips and brightness
 jitter; a box enters the targets when its object is visible enough (``min_visible``) and both
 sides of its crop-clipped box are at least ``min_side`` pixels and it keeps half its area.
-BatchNorm is trained (the frozen detector folds it into ``FrozenBatchNorm2d``). AdamW with a
+BatchNorm is trained (the frozen detector folds it into ``FrozenBatchNorm2d``). With
+``rpn_only`` a round from a checkpoint trains the RPN alone: the backbone and FPN stay as they
+are (BatchNorm statistics too), so the p3 features, and a Siamese head trained on them
+(:func:`egoloc.models.detector.features_fingerprint`), stay valid while the proposals change
+(e.g. a detector adapted to new scenes under a head already trained). AdamW with a
 linear warm-up and a cosine decay. The result is written in float16 with
 :func:`~egoloc.models.detector.save_detector_checkpoint`, with the proposal recall measured on
 the validation worlds.
@@ -84,6 +88,8 @@ class DetectorTraining:
         save_every: write the checkpoint every this many steps (a killed run loses little;
             ``--init`` continues from it).
         seed: seed of the initialisation and the sampling.
+        rpn_only: train the RPN alone on the frozen backbone and FPN of the ``init`` checkpoint
+            (needs one, and ``appearance_weight`` 0: that loss trains the features).
     """
 
     steps: int = 3000
@@ -101,6 +107,7 @@ class DetectorTraining:
     every: int = 1
     save_every: int = 100
     seed: int = 0
+    rpn_only: bool = False
 
 
 @dataclass
@@ -254,6 +261,12 @@ def train_detector(
     round of training with a fresh schedule); return the network and its figures.
     ``save(net, figures)`` is called every ``cfg.save_every`` steps; ``crop`` is the visual
     crop preprocessing of the appearance loss (the head's settings)."""
+    if cfg.rpn_only and init is None:
+        raise InputError("detector training", "init", "a checkpoint whose RPN to train", None)
+    if cfg.rpn_only and cfg.appearance_weight > 0:
+        raise InputError(
+            "detector training", "appearance_weight", "0 with rpn_only", cfg.appearance_weight
+        )
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     net = ProposalNet(config, norm_layer=nn.BatchNorm2d)
@@ -261,11 +274,14 @@ def train_detector(
         _load_compatible(net, Path(init))
     net.rpn.proposal_matcher = Matcher(cfg.fg_iou, cfg.bg_iou, allow_low_quality_matches=True)
     net.train()
+    if cfg.rpn_only:
+        net.backbone.requires_grad_(False).eval()
     crop = crop or CropConfig()
     n_ids = 1 + max((int(f.ids.max()) for f in train if len(f.ids)), default=0)
     # training only: instances from their p3 features, in the frame and as visual crops
     classifier = nn.Linear(config.fpn_channels * config.roi_size**2, n_ids)
-    params = [*net.parameters(), *classifier.parameters()]
+    trained = net.rpn if cfg.rpn_only else net
+    params = [*trained.parameters(), *classifier.parameters()]
     opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
 
     def factor(step: int) -> float:
@@ -285,7 +301,8 @@ def train_detector(
         samples = [_sample(train[i], cfg, rng) for i in picks]
         x = torch.stack([(s[0] - mean) / std for s in samples])
         images = ImageList(x, [tuple(x.shape[-2:])] * len(samples))
-        features = net.backbone(x)
+        with torch.set_grad_enabled(not cfg.rpn_only):
+            features = net.backbone(x)
         _, losses = net.rpn(images, features, [{"boxes": s[1]} for s in samples])
         loss = losses["loss_objectness"] + losses["loss_rpn_box_reg"]
         appearance = loss.new_zeros(())
@@ -364,6 +381,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, help="output checkpoint (.pt, float16)")
     d = DetectorTraining()
     for f in dataclasses.fields(DetectorTraining):
+        if f.name == "rpn_only":
+            parser.add_argument(
+                "--rpn-only",
+                action="store_true",
+                help="train the RPN alone on the frozen backbone and FPN of --init",
+            )
+            continue
         parser.add_argument(
             f"--{f.name.replace('_', '-')}",
             type=type(getattr(d, f.name)),

@@ -11,10 +11,14 @@ pairs by rank), and the first two again per object size (:data:`egoloc.models.la
 e.g. ``top1_accuracy_lt16px``, with the group's frame count ``frames_lt16px``).
 
 Checkpoints hold the head, the optimiser state and the settings, not the frozen detector's
-weights: the detector is rebuilt from its config (``"coco"``, a file, ``"asset:NAME"``) and its
-weights' fingerprint must match the one recorded at training time. :func:`export_checkpoint`
-slims a checkpoint to the head in float16 (what ships in ``egoloc/assets``) and
-:func:`load_retrieval_model` turns either into a :class:`RetrievalModel` for inference.
+weights: the detector is rebuilt from its config (``"coco"``, a file, ``"asset:NAME"``) and the
+fingerprint of its features (backbone and FPN,
+:attr:`~egoloc.models.detector.FrozenDetector.features_fingerprint`) must match the one recorded
+at training time, ``egoloc.detector_features`` (a detector whose RPN alone was trained again
+keeps it; checkpoints from before it record the whole file's, ``detector_fingerprint``).
+:func:`export_checkpoint` slims a checkpoint to the head in float16 (what ships in
+``egoloc/assets``) and :func:`load_retrieval_model` turns either into a :class:`RetrievalModel`
+for inference.
 """
 
 from __future__ import annotations
@@ -51,9 +55,10 @@ from egoloc.utils.io import atomic_path
 log = logging.getLogger("egoloc.models.module")
 
 DEFAULT_CHECKPOINT = ASSETS_DIR / "siamese_synthetic.pt"
-SHIPPED_MODEL_SEEDS = (1000, 1001, 1002, 2000, 2001)
-"""Seeds of the synthetic worlds the shipped model was trained (1000-1002) and validated
-(2000, 2001) on (``egoloc/assets/README.md``): benchmarks of that model refuse them."""
+SHIPPED_MODEL_SEEDS = (1000, 1001, 1002, 1005, 2000, 2001)
+"""Seeds of the synthetic worlds the shipped model was trained (1000-1002, and 1005 for its
+detector's last, RPN-only round) and validated (2000, 2001) on (``egoloc/assets/README.md``):
+benchmarks of that model refuse them."""
 EXPORT_FORMAT = "egoloc-retrieval-model"
 HPARAM_SECTIONS = ("detector", "head", "crop", "loss", "optim", "score")
 """The settings a checkpoint records (``hyper_parameters``); a section it lacks is defaulted."""
@@ -404,7 +409,7 @@ class SiameseModule(LightningModule):
         for key in [k for k in state if k.startswith("detector.")]:
             del state[key]
         checkpoint["egoloc"] = {
-            "detector_fingerprint": self.detector.fingerprint,
+            "detector_features": self.detector.features_fingerprint,
             "init_from": self.init_from,
             "train_seconds": self.train_seconds(),
         }
@@ -413,14 +418,7 @@ class SiameseModule(LightningModule):
         """Refuse a checkpoint trained on another detector; put the detector's weights back."""
         info = checkpoint.get("egoloc", {})
         self._seconds_before = float(info.get("train_seconds", 0.0))
-        saved = info.get("detector_fingerprint")
-        if saved is not None and saved != self.detector.fingerprint:
-            raise InputError(
-                "checkpoint",
-                "egoloc.detector_fingerprint",
-                f"the configured detector weights' fingerprint {self.detector.fingerprint[:12]}",
-                saved[:12],
-            )
+        check_detector("checkpoint", info, self.detector)
         checkpoint["state_dict"].update(
             {f"detector.{k}": v for k, v in self.detector.state_dict().items()}
         )
@@ -437,6 +435,31 @@ def _gather_flat(module: LightningModule, values: Tensor) -> Tensor:
     padded[:n] = values.to(module.device)
     gathered = cast(Tensor, module.all_gather(padded)).reshape(len(sizes), -1)
     return torch.cat([row[:s] for row, s in zip(gathered, sizes, strict=True)]).cpu()
+
+
+def check_detector(source: str | Path, info: dict[str, Any], detector: FrozenDetector) -> None:
+    """Refuse a head trained on another detector's features: ``info`` (a checkpoint's
+    ``egoloc`` record) names them by ``detector_features`` or, before that existed, by the
+    whole file's ``detector_fingerprint``; a record with neither is not checked.
+
+    Raises:
+        InputError: the recorded fingerprint differs from the detector's.
+    """
+    if "detector_features" in info:
+        name, have = "detector_features", detector.features_fingerprint
+    elif "detector_fingerprint" in info:
+        name, have = "detector_fingerprint", detector.fingerprint
+    else:
+        return
+    saved = str(info[name])
+    if saved != have:
+        raise InputError(
+            source,
+            f"egoloc.{name}",
+            f"that of the detector weights {detector.config.weights!r} ({have[:12]}): the head "
+            "was trained on another detector",
+            saved[:12],
+        )
 
 
 def _read_model_file(path: Path) -> dict[str, Any]:
@@ -533,15 +556,7 @@ def module_from_checkpoint(checkpoint: str | os.PathLike[str]) -> SiameseModule:
     data = _read_model_file(path)
     hp = data["hyper_parameters"]
     module = SiameseModule(**{k: hp.get(k) for k in HPARAM_SECTIONS})
-    saved = data.get("egoloc", {}).get("detector_fingerprint")
-    if saved is not None and saved != module.detector.fingerprint:
-        raise InputError(
-            path,
-            "egoloc.detector_fingerprint",
-            f"the fingerprint of the detector weights {module.detector_config.weights!r} "
-            f"({module.detector.fingerprint[:12]}): the head was trained on another detector",
-            saved[:12],
-        )
+    check_detector(path, data.get("egoloc", {}), module.detector)
     module.head.load_state_dict(_head_weights(path, data, module.head))
     return module
 

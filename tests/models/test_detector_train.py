@@ -120,3 +120,27 @@ def test_init_from_a_checkpoint_with_other_anchors(tmp_path, tiny_configs):
     key = "backbone.body.layer1.0.conv1.weight"
     torch.testing.assert_close(net.state_dict()[key], old.state_dict()[key].half().float())
     assert net.rpn.head.cls_logits.weight.shape[0] == 2 * old.rpn.head.cls_logits.weight.shape[0]
+
+
+def test_an_rpn_only_round_keeps_the_features_and_trains_the_proposals(tmp_path, tiny_configs):
+    config = tiny_configs[0]
+    frames = [grey_boxes([[10, 10, 30, 30], [60, 40, 90, 70]]) for _ in range(3)]
+    first, _ = train_detector(
+        config, frames, DetectorTraining(steps=2, batch_size=2, crop=64, warmup_steps=1)
+    )  # trained BatchNorm statistics, which the round must not move
+    path = save_detector_checkpoint(tmp_path / "det.pt", first)
+    cfg = DetectorTraining(
+        steps=3, batch_size=2, crop=64, lr=1e-2, warmup_steps=1, appearance_weight=0, rpn_only=True
+    )
+    net, _ = train_detector(config, frames, cfg, init=path)
+    again = save_detector_checkpoint(tmp_path / "det_rpn.pt", net)
+    before = FrozenDetector(type(config)(**{**config.__dict__, "weights": str(path)}))
+    after = FrozenDetector(type(config)(**{**config.__dict__, "weights": str(again)}))
+    assert before.features_fingerprint == after.features_fingerprint
+    assert before.fingerprint != after.fingerprint
+    old, new = before.net.rpn.state_dict(), after.net.rpn.state_dict()
+    assert any(not torch.equal(old[k], new[k]) for k in old)
+    with pytest.raises(InputError, match="init"):
+        train_detector(config, frames, cfg)
+    with pytest.raises(InputError, match="appearance_weight"):
+        train_detector(config, frames, DetectorTraining(rpn_only=True), init=path)

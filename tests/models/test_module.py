@@ -68,13 +68,15 @@ def write_config(tmp_path: Path, world: Path, detector_cfg, head_cfg, **trainer)
     return path
 
 
-def head_checkpoint(model: SiameseModule, fingerprint: str) -> dict:
+def head_checkpoint(
+    model: SiameseModule, fingerprint: str, record: str = "detector_features"
+) -> dict:
     """A checkpoint dict of ``model``'s settings and head, recording ``fingerprint`` as the
-    detector it was trained on."""
+    detector it was trained on (``record``: ``detector_fingerprint`` in older checkpoints)."""
     return {
         "hyper_parameters": dict(model.hparams),
         "state_dict": {f"head.{k}": v for k, v in model.head.state_dict().items()},
-        "egoloc": {"detector_fingerprint": fingerprint},
+        "egoloc": {record: fingerprint},
     }
 
 
@@ -218,7 +220,7 @@ def test_rank_is_a_weighted_geometric_mean_of_similarity_and_objectness():
 def test_export_sets_the_objectness_weight(tiny_configs, tmp_path):
     det, head = tiny_configs
     model = SiameseModule(det, head)
-    ckpt = head_checkpoint(model, model.detector.fingerprint)
+    ckpt = head_checkpoint(model, model.detector.features_fingerprint)
     del ckpt["hyper_parameters"]["score"]  # a checkpoint from before the setting existed
     torch.save(ckpt, tmp_path / "old.ckpt")
     assert load_retrieval_model(tmp_path / "old.ckpt").score_config == ScoreConfig(0.0)
@@ -233,6 +235,38 @@ def test_export_sets_the_objectness_weight(tiny_configs, tmp_path):
     with pytest.raises(InputError, match="objectness_weight"):
         export_checkpoint(tmp_path / "old.ckpt", tmp_path / "bad.pt", None, 2.0)
     assert not (tmp_path / "bad.pt").exists()
+
+
+def test_a_head_follows_its_detector_features_not_the_rpn(tiny_configs, tmp_path):
+    det, head = tiny_configs
+    net = ProposalNet(det)
+    first = save_detector_checkpoint(tmp_path / "det.pt", net)
+    with torch.no_grad():  # the RPN trained again: the backbone and FPN, so p3, are the same
+        for p in net.rpn.parameters():
+            p.add_(0.5)
+    again = save_detector_checkpoint(tmp_path / "det_rpn.pt", net)
+    trained = SiameseModule(dataclasses.replace(det, weights=str(first)), head)
+    moved = SiameseModule(dataclasses.replace(det, weights=str(again)), head)
+    assert trained.detector.fingerprint != moved.detector.fingerprint  # the score caches' key
+    assert trained.detector.features_fingerprint == moved.detector.features_fingerprint
+    torch.save(head_checkpoint(moved, trained.detector.features_fingerprint), tmp_path / "h.pt")
+    load_retrieval_model(tmp_path / "h.pt")
+    # a checkpoint from before the features' record names the whole file, and is held to it
+    old = head_checkpoint(moved, trained.detector.fingerprint, "detector_fingerprint")
+    torch.save(old, tmp_path / "old.pt")
+    with pytest.raises(InputError, match="detector_fingerprint.*another detector"):
+        load_retrieval_model(tmp_path / "old.pt")
+    old["egoloc"]["detector_fingerprint"] = moved.detector.fingerprint
+    torch.save(old, tmp_path / "old.pt")
+    load_retrieval_model(tmp_path / "old.pt")
+    # another backbone is another detector
+    with torch.no_grad():
+        next(net.backbone.parameters()).add_(0.5)
+    other = save_detector_checkpoint(tmp_path / "det_other.pt", net)
+    refused = SiameseModule(dataclasses.replace(det, weights=str(other)), head)
+    torch.save(head_checkpoint(refused, trained.detector.features_fingerprint), tmp_path / "o.pt")
+    with pytest.raises(InputError, match="detector_features.*another detector"):
+        load_retrieval_model(tmp_path / "o.pt")
 
 
 def test_bad_checkpoints_are_refused(tiny_configs, tmp_path):
@@ -251,7 +285,7 @@ def test_bad_checkpoints_are_refused(tiny_configs, tmp_path):
     with pytest.raises(InputError, match="another detector"):
         load_retrieval_model(tmp_path / "mismatch.pt")
     # a head of another shape than its settings say
-    ckpt["egoloc"]["detector_fingerprint"] = model.detector.fingerprint
+    ckpt["egoloc"]["detector_features"] = model.detector.features_fingerprint
     ckpt["hyper_parameters"]["head"] = {**ckpt["hyper_parameters"]["head"], "hidden": 64}
     torch.save(ckpt, tmp_path / "shape.pt")
     with pytest.raises(InputError, match="head weights"):

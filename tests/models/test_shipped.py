@@ -33,8 +33,8 @@ def model():
 def test_the_default_model_is_the_shipped_head_on_the_shipped_detector(model):
     data, _ = read_checkpoint(DEFAULT_CHECKPOINT)
     assert data["hyper_parameters"]["detector"]["weights"] == "asset:detector_synthetic.pt"
-    # load_retrieval_model checks the detector's fingerprint against the head's record
-    assert data["egoloc"]["detector_fingerprint"] == model.detector.fingerprint
+    # load_retrieval_model checks the detector's features against the head's record
+    assert data["egoloc"]["detector_features"] == model.detector.features_fingerprint
     assert not model.head.training
     # the objectness weight chosen on the validation world (egoloc/assets/README.md)
     assert model.score_config.objectness_weight == pytest.approx(0.3)
