@@ -55,10 +55,9 @@ from egoloc.utils.io import atomic_path
 log = logging.getLogger("egoloc.models.module")
 
 DEFAULT_CHECKPOINT = ASSETS_DIR / "siamese_synthetic.pt"
-SHIPPED_MODEL_SEEDS = (1000, 1001, 1002, 1005, 2000, 2001)
-"""Seeds of the synthetic worlds the shipped model was trained (1000-1002, and 1005 for its
-detector's last, RPN-only round) and validated (2000, 2001) on (``egoloc/assets/README.md``):
-benchmarks of that model refuse them."""
+SHIPPED_MODEL_SEEDS = (1000, 1001, 1002, 2000, 2001)
+"""Seeds of the synthetic worlds the shipped model was trained (1000-1002) and validated
+(2000, 2001) on (``egoloc/assets/README.md``): benchmarks of that model refuse them."""
 EXPORT_FORMAT = "egoloc-retrieval-model"
 HPARAM_SECTIONS = ("detector", "head", "crop", "loss", "optim", "score")
 """The settings a checkpoint records (``hyper_parameters``); a section it lacks is defaulted."""
