@@ -42,7 +42,7 @@ import logging
 import os
 import zipfile
 from collections import OrderedDict
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -449,13 +449,20 @@ def save_detector_checkpoint(
     return out
 
 
+def state_digest(state: Mapping[str, Tensor]) -> str:
+    """sha256 of named tensors, in name order, over their names and raw bytes."""
+    digest = hashlib.sha256()
+    for name, tensor in sorted(state.items()):
+        digest.update(name.encode())
+        digest.update(
+            tensor.detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy().tobytes()
+        )
+    return digest.hexdigest()
+
+
 def features_fingerprint(net: ProposalNet) -> str:
     """A digest of the backbone's and FPN's weights as loaded (float32), not the RPN's."""
-    digest = hashlib.sha256()
-    for name, tensor in sorted(net.backbone.state_dict().items()):
-        digest.update(name.encode())
-        digest.update(tensor.detach().float().cpu().contiguous().numpy().tobytes())
-    return digest.hexdigest()
+    return state_digest({k: v.float() for k, v in net.backbone.state_dict().items()})
 
 
 def _check_images(images: list[Tensor]) -> None:

@@ -66,6 +66,7 @@ from egoloc.data.ego4d.vq2d import VQ2DQuery
 from egoloc.data.frames import FrameSource
 from egoloc.data.images import box_scale, image_to_tensor, scaled_box
 from egoloc.errors import InputError
+from egoloc.models.detector import state_digest
 from egoloc.retrieval.result import ClipProposals, QueryResponse
 from egoloc.utils.io import atomic_path, check_zip, settings_hash
 
@@ -134,11 +135,9 @@ def cache_file(config: ScoringConfig) -> str:
 def model_identity(model: RetrievalModel) -> str:
     """A fingerprint of the model's weights and its detector, crop and ranking settings (the
     part of the cache key that says which model made the scores)."""
-    digest = hashlib.sha256()
-    for name, tensor in sorted(model.state_dict().items()):
-        digest.update(name.encode())
-        digest.update(tensor.detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy())
-    return settings_hash(digest.hexdigest(), model.detector.config, model.crop, model.score_config)
+    return settings_hash(
+        state_digest(model.state_dict()), model.detector.config, model.crop, model.score_config
+    )
 
 
 class _ClipFrames(Dataset):
