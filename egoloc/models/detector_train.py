@@ -381,18 +381,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, help="output checkpoint (.pt, float16)")
     d = DetectorTraining()
     for f in dataclasses.fields(DetectorTraining):
-        if f.name == "rpn_only":
-            parser.add_argument(
-                "--rpn-only",
-                action="store_true",
-                help="train the RPN alone on the frozen backbone and FPN of --init",
-            )
-            continue
-        parser.add_argument(
-            f"--{f.name.replace('_', '-')}",
-            type=type(getattr(d, f.name)),
-            default=getattr(d, f.name),
-        )
+        flag, default = f"--{f.name.replace('_', '-')}", getattr(d, f.name)
+        if isinstance(default, bool):  # type=bool would take any word, "False" too, as True
+            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=default)
+        else:
+            parser.add_argument(flag, type=type(default), default=default)
     parser.add_argument("--init", default=None, help="continue from this detector checkpoint")
     parser.add_argument("--threads", type=int, default=2, help="torch CPU threads")
 

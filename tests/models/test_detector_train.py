@@ -144,3 +144,18 @@ def test_an_rpn_only_round_keeps_the_features_and_trains_the_proposals(tmp_path,
         train_detector(config, frames, cfg)
     with pytest.raises(InputError, match="appearance_weight"):
         train_detector(config, frames, DetectorTraining(rpn_only=True), init=path)
+
+
+def test_the_command_line_takes_every_training_setting():
+    import argparse
+
+    from egoloc.models.detector_train import add_arguments
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    base = ["--config", "c.yaml", "--data", "w", "--out", "o.pt"]
+    args = parser.parse_args(base)
+    assert args.rpn_only is False and args.steps == DetectorTraining().steps
+    args = parser.parse_args([*base, "--rpn-only", "--steps", "5", "--appearance-weight", "0"])
+    assert args.rpn_only is True and args.steps == 5 and args.appearance_weight == 0.0
+    assert parser.parse_args([*base, "--no-rpn-only"]).rpn_only is False
