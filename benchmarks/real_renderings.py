@@ -18,9 +18,15 @@ For each scan folder under ``--renderings`` (a ``geo.txt`` and its images):
 Both run on ``--threads`` threads (2). Per scan and pipeline: ``images``, ``posed``,
 ``flagged`` (posed but not verified), ``median_error_m``, ``p90_error_m``, ``max_error_m``
 (centre error after the Sim3, over the posed unflagged images), ``wrong_unflagged`` (unflagged
-poses over 5 cm), ``wrong_flagged`` and ``seconds``; ours also ``flagged_by_checks`` and
-``wrong_unflagged_by_checks``: the same without the ``geo.txt`` distance check (the checks a
-clip's frames get, which know no centre). ``summary`` adds them up per pipeline.
+poses over 5 cm), ``wrong_flagged``, ``seconds`` (wall) and ``cpu_seconds`` (user and system
+time of all its threads and processes: the fairer comparison on a shared machine); ours also
+``flagged_by_checks`` and ``wrong_unflagged_by_checks``: the same without the ``geo.txt``
+distance check (the checks a clip's frames get, which know no centre). ``summary`` adds them up
+per pipeline.
+
+Each pipeline's figures of a scan are saved beside its work (``figures.json``); with
+``--resume`` a scan whose figures were saved with the same settings is not run again, so a long
+peer run can be done once, apart (``--only peer``), and joined to ours later.
 
     python benchmarks/real_renderings.py --renderings /tmp/scans --json real.json [--peer]
 """
@@ -30,6 +36,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import logging
+import resource
 import shutil
 import subprocess
 import sys
@@ -46,7 +53,7 @@ from egoloc.geometry.pose import pose_from_colmap
 from egoloc.geometry.sfm.config import SfMConfig
 from egoloc.geometry.sfm.folder import folder_frames, known_centres, pose_folder
 from egoloc.geometry.sfm.verify import verify_poses
-from egoloc.utils.io import write_json
+from egoloc.utils.io import read_json, write_json
 
 log = logging.getLogger("egoloc.bench")
 
@@ -54,8 +61,17 @@ WRONG_M = 0.05
 """A pose whose centre is farther than this from its ``geo.txt`` centre is wrong."""
 
 
+def cpu_seconds() -> float:
+    """User and system seconds of this process's threads and of its finished children."""
+    total = 0.0
+    for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN):
+        usage = resource.getrusage(who)
+        total += usage.ru_utime + usage.ru_stime
+    return total
+
+
 def scan_figures(
-    images: int, errors: dict[str, float], flagged: set[str], seconds: float
+    images: int, errors: dict[str, float], flagged: set[str], seconds: float, cpu: float
 ) -> dict[str, Any]:
     """The figures of one pipeline on one scan.
 
@@ -64,6 +80,7 @@ def scan_figures(
         errors: centre error (metres) of every posed image, by name.
         flagged: the posed images it flagged.
         seconds: its wall time.
+        cpu: its CPU time (:func:`cpu_seconds` after less before).
     """
     kept = np.array([e for n, e in errors.items() if n not in flagged])
 
@@ -80,6 +97,7 @@ def scan_figures(
         "wrong_unflagged": int(np.sum(kept > WRONG_M)),
         "wrong_flagged": sum(errors[n] > WRONG_M for n in flagged),
         "seconds": seconds,
+        "cpu_seconds": cpu,
     }
 
 
@@ -87,15 +105,15 @@ def run_ours(scan: Path, work: Path, conf: SfMConfig) -> dict[str, Any]:
     frames = folder_frames(scan)
     known = known_centres(load_renderings(scan / "geo.txt"), frames, scan / "geo.txt")
     shutil.rmtree(work, ignore_errors=True)
-    t = time.perf_counter()
+    t, c = time.perf_counter(), cpu_seconds()
     result = pose_folder(frames, work, conf, known, WRONG_M)
-    seconds = time.perf_counter() - t
+    seconds, cpu = time.perf_counter() - t, cpu_seconds() - c
     names = result.names
     errors = {names[fn]: e for fn, e in result.centre_errors.items()}
     flagged = {names[fn] for fn in result.poses.unverified if names[fn] in errors}
     checks = verify_poses(dataclasses.replace(result.poses, unverified={}), conf).unverified
     by_checks = {names[fn] for fn in checks if names[fn] in errors}
-    out = scan_figures(len(frames), errors, flagged, seconds)
+    out = scan_figures(len(frames), errors, flagged, seconds, cpu)
     out["flagged_by_checks"] = len(by_checks)
     out["wrong_unflagged_by_checks"] = sum(
         e > WRONG_M for n, e in errors.items() if n not in by_checks
@@ -117,7 +135,7 @@ def run_peer(scan: Path, work: Path, threads: int) -> dict[str, Any]:
     (work / "sparse").mkdir(parents=True)
     (work / "list.txt").write_text("".join(f"{n}\n" for n in geo))
     db, th = str(work / "database.db"), str(threads)
-    t = time.perf_counter()
+    t, c = time.perf_counter(), cpu_seconds()
     _colmap("feature_extractor", "--database_path", db, "--image_path", str(scan),
             "--image_list_path", str(work / "list.txt"), "--SiftExtraction.use_gpu", "0",
             "--SiftExtraction.num_threads", th)  # fmt: skip
@@ -144,21 +162,48 @@ def run_peer(scan: Path, work: Path, threads: int) -> dict[str, Any]:
             if image.has_pose and image.name not in errors and image.name in geo:
                 centre = pose_from_colmap(image)[:3, 3]
                 errors[image.name] = float(np.linalg.norm(centre - geo[image.name]))
-    seconds = time.perf_counter() - t
-    out = scan_figures(len(geo), errors, set(), seconds)
+    seconds, cpu = time.perf_counter() - t, cpu_seconds() - c
+    out = scan_figures(len(geo), errors, set(), seconds, cpu)
     out["models"] = len(models)
     return out
 
 
 def summarise(scans: dict[str, dict[str, Any]], side: str) -> dict[str, Any]:
     rows = [s[side] for s in scans.values() if side in s]
-    keys = ("images", "posed", "flagged", "wrong_unflagged", "wrong_flagged", "seconds")
-    out: dict[str, Any] = {k: sum(r[k] for r in rows) for k in keys}
+    keys = (
+        "images",
+        "posed",
+        "flagged",
+        "wrong_unflagged",
+        "wrong_flagged",
+        "seconds",
+        "cpu_seconds",
+    )
+    out: dict[str, Any] = {k: sum(r.get(k, 0) for r in rows) for k in keys}
     out["median_error_m_per_scan"] = [r["median_error_m"] for r in rows]
     if side == "ours":
         out["flagged_by_checks"] = sum(r["flagged_by_checks"] for r in rows)
         out["wrong_unflagged_by_checks"] = sum(r["wrong_unflagged_by_checks"] for r in rows)
     return out
+
+
+def run_side(
+    side: str, scan: Path, work: Path, settings: dict[str, Any], resume: bool, conf: SfMConfig
+) -> dict[str, Any]:
+    """One pipeline's figures of one scan, saved in ``work/figures.json`` with ``settings``;
+    with ``resume``, figures saved before with the same settings are taken as they are."""
+    saved = work / "figures.json"
+    if resume and saved.is_file():
+        record = read_json(saved)
+        if record.get("settings") == settings:
+            log.info("%s %s: figures of an earlier run (%s)", scan.name, side, saved)
+            return dict(record["figures"])
+    if side == "ours":
+        figures = run_ours(scan, work, conf)
+    else:
+        figures = run_peer(scan, work, settings["threads"])
+    write_json(saved, {"settings": settings, "figures": figures})
+    return figures
 
 
 def _mm(value: float | None) -> str:
@@ -170,6 +215,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--renderings", type=Path, required=True, help="folder of scan folders")
     p.add_argument("--json", type=Path, required=True)
     p.add_argument("--peer", action="store_true", help="also EgoLoc's COLMAP 3.8 commands")
+    p.add_argument("--only", choices=("ours", "peer"), help="run this pipeline alone")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="take the saved figures of scans done before with the same settings",
+    )
     p.add_argument("--seed", type=int, default=0, help="RANSAC and mapper seed (ours)")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--max-image-size", type=int, default=-1, help="ours: longest side SIFT sees")
@@ -183,34 +234,42 @@ def main(argv: list[str] | None = None) -> int:
     folders = sorted(d for d in args.renderings.iterdir() if (d / "geo.txt").is_file())
     if args.scans:  # in the order given
         folders = [args.renderings / name for name in args.scans]
+    sides = ("ours", "peer") if args.peer else ("ours",)
+    if args.only:
+        sides = (args.only,)
+    settings = {
+        "ours": {"sfm": conf.fingerprint(), "threads": args.threads, "wrong_m": WRONG_M},
+        "peer": {"colmap": _colmap_version() if "peer" in sides else None,
+                 "threads": args.threads, "wrong_m": WRONG_M},
+    }  # fmt: skip
     scans: dict[str, dict[str, Any]] = {}
     for scan in folders:
-        scans[scan.name] = {"ours": run_ours(scan, args.work / "ours" / scan.name, conf)}
-        write_json(args.json, {"scans": scans})  # what is done so far
-        if args.peer:
-            scans[scan.name]["peer"] = run_peer(scan, args.work / "peer" / scan.name, args.threads)
-            write_json(args.json, {"scans": scans})
-    sides = ("ours", "peer") if args.peer else ("ours",)
+        scans[scan.name] = {}
+        for side in sides:
+            work = args.work / side / scan.name
+            scans[scan.name][side] = run_side(side, scan, work, settings[side], args.resume, conf)
+            write_json(args.json, {"scans": scans})  # what is done so far
     result = {
         "settings": {
             "seed": args.seed,
             "max_image_size": args.max_image_size,
             "threads": args.threads,
             "wrong_m": WRONG_M,
-            "peer": _colmap_version() if args.peer else None,
+            "peer": settings["peer"]["colmap"],
         },
         "scans": scans,
         "summary": {side: summarise(scans, side) for side in sides},
     }
     write_json(args.json, result)
-    print(f"{'scan':<18} {'side':<5} {'images':>6} {'posed':>5} {'flagged':>7} {'median mm':>9} "
-          f"{'p90 mm':>7} {'max mm':>8} {'wrong unfl.':>11} {'seconds':>8}")  # fmt: skip
+    print(f"{'scan':<18} {'side':<5} {'images':>6} {'posed':>5} {'flagged':>7} "
+          f"{'median mm':>9} {'p90 mm':>7} {'max mm':>8} {'wrong unfl.':>11} {'seconds':>8} "
+          f"{'cpu s':>8}")  # fmt: skip
     for name, by_side in scans.items():
         for side, r in by_side.items():
             print(f"{name:<18} {side:<5} {r['images']:>6} {r['posed']:>5} {r['flagged']:>7} "
                   f"{_mm(r['median_error_m']):>9} {_mm(r['p90_error_m']):>7} "
                   f"{_mm(r['max_error_m']):>8} {r['wrong_unflagged']:>11} "
-                  f"{r['seconds']:>8.1f}")  # fmt: skip
+                  f"{r['seconds']:>8.1f} {r.get('cpu_seconds', float('nan')):>8.1f}")  # fmt: skip
     return 0
 
 
