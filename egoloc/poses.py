@@ -1,6 +1,10 @@
 """``egoloc poses``: pose a folder of photos (in no order, or a video's frames with
 ``--sequential``), check every pose, and with ``--geo`` register to known camera centres.
 
+Intrinsics are unknown and refined by the mapper: each image's own by default (photos taken at
+different zooms, renderings of different fields of view), or one camera shared by all with
+``--cameras shared`` (the default with ``--sequential``: a video's frames).
+
 Matching: every pair up to ``--exhaustive-max`` images (150 by default); beyond it each image
 with its 30 most similar by a bag of SIFT words learnt from the folder itself
 (:func:`egoloc.geometry.sfm.matching.retrieval_pairs`). ``--geo GEO.txt`` (``name X Y Z`` lines,
@@ -49,6 +53,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="camera model of the (unknown) intrinsics",
     )  # fmt: skip
     parser.add_argument(
+        "--cameras", choices=("per-image", "shared"),
+        help="intrinsics of each image its own, or shared by all "
+        "(default: per-image, shared with --sequential)",
+    )  # fmt: skip
+    parser.add_argument(
         "--sequential", action="store_true",
         help="the images are a video's frames in name order: match each with its successors",
     )  # fmt: skip
@@ -75,6 +84,8 @@ def config(args: argparse.Namespace) -> SfMConfig:
     """The pose settings of the command's arguments."""
     return SfMConfig(
         camera_model=args.camera_model,
+        camera_per_image=(args.cameras or ("shared" if args.sequential else "per-image"))
+        == "per-image",
         matching="sequential" if args.sequential else "unordered",
         exhaustive_max_images=args.exhaustive_max,
         first_octave=args.first_octave,
@@ -127,16 +138,17 @@ def format_table(result: FolderPoses) -> str:
     """The per-image table, then the registrations, as text."""
     lines = [
         f"{'image':<24} {'posed':>5} {'model':>5} {'inliers':>7} {'reproj px':>9} "
-        f"{'centre m':>9}  verified"
+        f"{'focal px':>8} {'centre m':>9}  verified"
     ]
     for r in result.rows():
         err = "" if r["centre_error_m"] is None else f"{r['centre_error_m']:.4f}"
         reproj = "" if r["reprojection_error_px"] is None else f"{r['reprojection_error_px']:.2f}"
         model = "" if r["model"] is None else str(r["model"])
+        focal = "" if r["focal_px"] is None else f"{r['focal_px']:.1f}"
         verdict = "yes" if r["verified"] else ("-" if not r["posed"] else f"no: {r['reason']}")
         lines.append(
             f"{r['image']:<24} {'yes' if r['posed'] else 'no':>5} {model:>5} {r['inliers']:>7} "
-            f"{reproj:>9} {err:>9}  {verdict}"
+            f"{reproj:>9} {focal:>8} {err:>9}  {verdict}"
         )
     for reg in summary(result)["registrations"]:
         if reg["sim3"] is None:

@@ -75,6 +75,8 @@ def test_fixture_scan_posed_or_flagged(tmp_path: Path, egoloc_release_dir: Path)
     assert table["registrations"][0]["residual_m"] < 0.005
     poses = ClipPoses.load(out)
     assert poses.registered and poses.units == "metres"
+    assert sorted(poses.frame_cameras) == list(range(28))  # a camera each, by default
+    assert all(r["focal_px"] > 0 for r in rows)
     assert sorted(poses.unverified) == [i for i, r in enumerate(rows) if not r["verified"]]
     points, colors = read_ply(out / "scene.ply")
     assert len(points) > len(poses.points3d)  # the points and the cameras' markers

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 
+import cv2
 import numpy as np
 import pycolmap
 import pytest
@@ -22,7 +23,7 @@ from egoloc.geometry.sfm.database import (
     open_database,
     writing_database,
 )
-from egoloc.geometry.sfm.features import initial_camera
+from egoloc.geometry.sfm.features import extract_features, initial_camera
 from egoloc.geometry.sfm.localization import (
     Reference,
     correspondences_2d3d,
@@ -122,6 +123,28 @@ def test_save_load_round_trip(tmp_path) -> None:
         {"models": [{"model": 0}]},
         "abc",
     )
+
+
+def test_frame_cameras_travel_with_their_frames(tmp_path) -> None:
+    """A frame with intrinsics of its own keeps them through unposing others, a save and a
+    load; unposing it drops them, and every other frame has the clip's."""
+    own = Camera.radial_fisheye(200.0, 200.0, 120.0, 0.02, 0.0, 320, 240)
+    base = _two_frame_poses()
+    records = {3: PosedFrame(base.pose(3), "mapper", 0, np.zeros(0, int), np.zeros((0, 2)),
+                             np.zeros(0, int), camera=own)}  # fmt: skip
+    poses = assemble_poses(base.frame_numbers, records, base.points3d, base.point_model_id,
+                           FISHEYE)  # fmt: skip
+    assert poses.frame_cameras == {3: own}
+    assert poses.camera_of(3) == own and poses.camera_of(5) == FISHEYE
+    poses.save(tmp_path)
+    back = ClipPoses.load(tmp_path)
+    assert back.frame_cameras == {3: own} and back.camera == FISHEYE
+    assert back.unpose(back.frame_numbers == 3).frame_cameras == {}
+    meta = json.loads((tmp_path / "poses.json").read_text())
+    meta["frame_cameras"] = {"three": own.to_dict()}
+    write_json(tmp_path / "poses.json", meta, checksum=True)
+    with pytest.raises(InputError, match="frame_cameras"):
+        ClipPoses.load(tmp_path)
 
 
 def test_load_refuses_mismatched_or_missing_files(tmp_path) -> None:
@@ -322,6 +345,30 @@ def test_config_validation_and_initial_camera() -> None:
     cam = initial_camera(SfMConfig(initial_focal_factor=0.5), 640, 480)
     assert cam.model == "RADIAL_FISHEYE"
     np.testing.assert_allclose(cam.params, [320.0, 320.0, 240.0, 0.0, 0.0])
+
+
+@pytest.mark.parametrize("per_image", [False, True])
+def test_features_with_one_camera_or_a_camera_each(tmp_path, per_image: bool) -> None:
+    """Every image gets the initial guess: one camera shared, or a camera each; an unknown
+    focal length is no prior either way."""
+    rng = np.random.default_rng(0)
+    images = tmp_path / "images"
+    images.mkdir()
+    names = []
+    for k in range(3):
+        texture = cv2.GaussianBlur(rng.uniform(0, 255, (72, 96)).astype(np.uint8), (3, 3), 0)
+        names.append(f"{k:06d}.png")
+        cv2.imwrite(str(images / names[-1]), texture)
+    conf = SfMConfig(camera_model="SIMPLE_RADIAL", camera_per_image=per_image, first_octave=0)
+    guess = initial_camera(conf, 96, 72)
+    db_path = tmp_path / "database.db"
+    extract_features(db_path, images, names, guess, conf, prior_focal=False)
+    with open_database(db_path) as db:
+        cameras = db.read_all_cameras()
+        used = {image.camera_id for image in db.read_all_images()}
+    assert len(cameras) == len(used) == (3 if per_image else 1)
+    for cam in cameras:
+        assert Camera.from_colmap(cam) == guess and not cam.has_prior_focal_length
 
 
 def test_sequential_pairs_are_colmaps() -> None:

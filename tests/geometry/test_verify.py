@@ -91,6 +91,25 @@ def test_verify_flags_a_misplaced_pose_few_points_and_a_corner() -> None:
     assert fits["2"]["mean_error_px"] > 3 * fits["0"]["mean_error_px"]
 
 
+def test_a_frame_is_checked_through_its_own_intrinsics() -> None:
+    """Frame 3 seen through a narrower camera of its own: its pixels fit its own intrinsics,
+    and would be refused as misplaced through the clip's camera."""
+    points, poses = _scene()
+    rng = np.random.default_rng(2)
+    narrow = Camera.pinhole(420.0, 420.0, 160.0, 120.0, 320, 240)
+    frames = {k: _frame(T, points, rng) for k, T in enumerate(poses)}
+    px = narrow.project(transform_points(invert_pose(poses[3]), points))
+    ids = np.flatnonzero(narrow.in_image(px) & np.isfinite(px).all(axis=1))
+    noisy = px[ids] + rng.normal(0, 0.3, (len(ids), 2))
+    for own in (narrow, None):
+        frames[3] = PosedFrame(poses[3], "mapper", 0, np.arange(len(ids)), noisy, ids,
+                               camera=own)  # fmt: skip
+        clip = assemble_poses(np.arange(8), frames, points, np.zeros(len(points), int), CAMERA)
+        flagged = verify_poses(clip, SfMConfig()).unverified
+        assert (3 in flagged) == (own is None), flagged
+        assert set(flagged) <= {3}
+
+
 def test_verify_off_and_the_floor() -> None:
     poses = _poses()
     assert verify_poses(poses, SfMConfig(verify=False)).unverified == {}

@@ -21,6 +21,7 @@ _STEP_SETTINGS: dict[str, tuple[str, ...]] = {
     # the camera and the features in the database
     "features": (
         "camera_model",
+        "camera_per_image",
         "initial_focal_factor",
         "max_image_size",
         "max_num_features",
@@ -70,6 +71,10 @@ class SfMConfig:
     # camera
     camera_model: str = "RADIAL_FISHEYE"
     initial_focal_factor: float = 0.55  # unknown intrinsics: f = factor * max(width, height)
+    # unknown intrinsics of each image its own, each refined by the mapper (photos taken at
+    # different zooms, renderings of different fields of view); False: one camera shared by
+    # every frame (a video). A clip's frames always share one (the stages read poses.camera)
+    camera_per_image: bool = False
     # features
     max_image_size: int = -1  # longest side SIFT sees (-1: full resolution)
     max_num_features: int = 8192

@@ -1,5 +1,6 @@
 """SIFT features of a clip's images into its COLMAP database, with the camera they share
-(known intrinsics, or :func:`initial_camera`'s guess that the mapper refines).
+(known intrinsics, or :func:`initial_camera`'s guess that the mapper refines), or with a camera
+each (``SfMConfig.camera_per_image``: the same guess, refined image by image).
 """
 
 from __future__ import annotations
@@ -34,7 +35,8 @@ def extract_features(
     prior_focal: bool = True,
 ) -> None:
     """SIFT features of ``names`` (relative to ``image_dir``) into the database, all with one
-    new camera ``camera``; images that already have features are skipped by pycolmap.
+    new camera ``camera``, or with ``conf.camera_per_image`` each with a new camera of its own
+    equal to ``camera``; images that already have features are skipped by pycolmap.
 
     Args:
         prior_focal: whether the camera's focal length is known (it seeds the mapper's
@@ -46,11 +48,15 @@ def extract_features(
         raise ValueError("extract_features: settings not decided for the clip (SfMConfig.for_clip)")
     cam = camera.to_colmap()
     cam.has_prior_focal_length = prior_focal or cam.is_perspective_fisheye()
-    with open_database(db_path) as db:
-        camera_id = db.write_camera(cam)
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = camera.model
-    reader.existing_camera_id = camera_id
+    if conf.camera_per_image:
+        reader.camera_params = ",".join(repr(float(v)) for v in camera.params)
+        mode = pycolmap.CameraMode.PER_IMAGE
+    else:
+        with open_database(db_path) as db:
+            reader.existing_camera_id = db.write_camera(cam)
+        mode = pycolmap.CameraMode.SINGLE
     options = pycolmap.FeatureExtractionOptions()
     options.num_threads = conf.threads
     options.max_image_size = conf.max_image_size
@@ -62,8 +68,13 @@ def extract_features(
             db_path,
             image_dir,
             image_names=list(names),
-            camera_mode=pycolmap.CameraMode.SINGLE,
+            camera_mode=mode,
             reader_options=reader,
             extraction_options=options,
             device=pycolmap.Device.cpu,
         )
+    if conf.camera_per_image:  # pycolmap takes given parameters as a known focal length
+        with open_database(db_path) as db:
+            for own in db.read_all_cameras():
+                own.has_prior_focal_length = cam.has_prior_focal_length
+                db.update_camera(own)

@@ -4,7 +4,8 @@ known camera centres when some are given: :func:`pose_folder`.
 The images are the folder's ``.jpg``/``.jpeg``/``.png`` files in natural name order
 (``geo_2`` before ``geo_10``); image ``k`` of that order is frame ``k`` of the
 :class:`~egoloc.geometry.sfm.record.ClipPoses` (its names are listed beside the poses). They must
-all have one size (one camera, its intrinsics unknown and refined by the mapper). The chain::
+all have one size; their intrinsics are unknown and refined by the mapper, each image's own with
+``SfMConfig.camera_per_image`` (``ClipPoses.frame_cameras``), else one camera's. The chain::
 
     frames = folder_frames(images_dir)                    # (frame, path), all one size
     poses = reconstruct(frames, work_dir, conf)           # matching="unordered" or sequential
@@ -88,7 +89,7 @@ def folder_frames(images_dir: str | Path) -> list[tuple[int, Path]]:
             raise InputError(
                 path,
                 None,
-                f"{size[0]}x{size[1]} pixels like {paths[0].name} (one camera for all images)",
+                f"{size[0]}x{size[1]} pixels like {paths[0].name} (images of one size)",
                 f"{other[0]}x{other[1]}",
             )
     return list(enumerate(paths))
@@ -214,13 +215,15 @@ class FolderPoses:
     def rows(self) -> list[dict[str, Any]]:
         """One JSON-friendly row per image: ``image``, ``posed``, ``verified``, ``reason`` (why
         not verified, else ``None``), ``model``, ``inliers``, ``reprojection_error_px``,
-        ``centre_error_m`` (``None`` without a known centre)."""
+        ``focal_px`` (its intrinsics' focal length, mean of x and y), ``centre_error_m``
+        (``None`` without a known centre); ``None`` where unposed."""
         fits = pose_fits(self.poses)
         out = []
         for i, fn in enumerate(int(f) for f in self.poses.frame_numbers):
             posed = bool(self.poses.posed[i])
             fit = fits.get(fn)
             error = self.centre_errors.get(fn)
+            camera = self.poses.camera_of(fn)
             out.append(
                 {
                     "image": self.names[i],
@@ -231,6 +234,9 @@ class FolderPoses:
                     "inliers": int(self.poses.num_inliers[i]),
                     "reprojection_error_px": (
                         None if fit is None or not np.isfinite(fit.mean_error) else fit.mean_error
+                    ),
+                    "focal_px": (
+                        float(np.mean(camera.focal)) if posed and camera is not None else None
                     ),
                     "centre_error_m": error,
                 }

@@ -254,7 +254,8 @@ def localize_images(
         image_ids: database ids of the images to pose.
         poses: the map (posed frames with their observations, points, intrinsics).
         frame_ids: database image id of every clip frame.
-        camera: the images' intrinsics.
+        camera: the images' intrinsics (a guess when ``estimate_focal``); references with
+            intrinsics of their own (``ClipPoses.frame_cameras``) are seen through those.
         estimate_focal: estimate the focal length (images of unknown intrinsics).
         model_ids: the models to try (default: all).
         refused: filled with why each image not posed was refused, in words, by image id.
@@ -271,7 +272,8 @@ def localize_images(
     map_camera = poses.camera
     if map_camera is None:
         raise SfMFailure("cannot localise against a map without intrinsics")
-    ref_keypoints: dict[int, np.ndarray] = {}
+    id_to_frame = {image_id: fn for fn, image_id in frame_ids.items()}
+    ref_keypoints: dict[int, np.ndarray] = {}  # in map_camera's pixels
     found: dict[int, Localization] = {}
     why = refused if refused is not None else {}
     with open_database(db_path) as db:
@@ -290,9 +292,11 @@ def localize_images(
                 kp, pid = correspondences_2d3d(matches, refs)
                 for r in matches:
                     if r not in ref_keypoints:
-                        ref_keypoints[r] = np.asarray(db.read_keypoints(r))[:, :2].astype(
-                            np.float64
-                        )
+                        pixels = np.asarray(db.read_keypoints(r))[:, :2].astype(np.float64)
+                        own = poses.frame_cameras.get(id_to_frame.get(r, -1))
+                        if own is not None:  # the same rays through the map's camera
+                            pixels = map_camera.project(own.unproject(pixels))
+                        ref_keypoints[r] = pixels
                 kp_new, xyz_new = triangulated_correspondences(
                     matches, refs, ref_keypoints, kp, map_camera, conf
                 )
@@ -411,6 +415,7 @@ def localize_unregistered(
             ids,
             camera,
             conf,
+            estimate_focal=conf.camera_per_image,
             desc=f"localising (round {r + 1})",
             refused=refused,
         )
@@ -434,6 +439,7 @@ def localize_unregistered(
                 loc.pixels,
                 point_ids,
                 loc.inlier_ratio,
+                loc.camera if conf.camera_per_image else None,
             )
         current = replace_frames(
             dataclasses.replace(

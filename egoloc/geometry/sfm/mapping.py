@@ -186,6 +186,7 @@ def merge_models(
     frame_ids: dict[int, int],
     camera: Camera | None,
     frame_numbers: np.ndarray,
+    own_cameras: bool = False,
 ) -> tuple[ClipPoses, list[dict[str, Any]]]:
     """Frames and points of every model, those aligned to a larger model expressed in its
     frame.
@@ -201,6 +202,9 @@ def merge_models(
         camera: the clip's intrinsics (``None``: taken from the largest model, refined).
         frame_numbers: every frame of the clip, shape ``(F,)`` (those without features in
             the database too: they get no pose).
+        own_cameras: each frame keeps the intrinsics its model refined for its own camera
+            (``ClipPoses.frame_cameras``; images with a camera each), else all have
+            ``camera``.
 
     Returns:
         ``(poses, report)``: the mapper's poses (sources ``"mapper"`` or ``"none"``) and one
@@ -247,6 +251,7 @@ def merge_models(
                 np.array(image.get_observation_point2D_idxs(), dtype=np.int64),
                 np.array([p.xy for p in observed], dtype=np.float64).reshape(-1, 2),
                 np.array([index[int(p.point3D_id)] for p in observed], dtype=np.int64),
+                camera=Camera.from_colmap(rec.cameras[image.camera_id]) if own_cameras else None,
             )
             added += 1
         report.append(

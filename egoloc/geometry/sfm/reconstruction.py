@@ -131,7 +131,8 @@ def reconstruct(
         frames: ``(frame number, image path)`` of the clip's frames.
         work_dir: folder for the database, the models and the state (reused when resuming).
         conf: settings.
-        camera: the frames' intrinsics, held fixed; ``None`` to guess and refine them.
+        camera: the frames' intrinsics, held fixed; ``None`` to guess and refine them (one
+            camera for all, or with ``conf.camera_per_image`` one for each frame).
 
     Returns:
         Poses in the reconstruction's frame (``units="reconstruction"``).
@@ -145,6 +146,8 @@ def reconstruct(
     if not items:
         raise SfMFailure("the clip has no frames")
     conf = conf.for_clip(len(items))
+    if camera is not None:  # known intrinsics are every frame's
+        conf = dataclasses.replace(conf, camera_per_image=False)
     frame_numbers = np.array(sorted(int(fn) for fn, _ in frames), dtype=np.int64)
     key = conf.fingerprint(
         None if camera is None else camera.to_dict(),
@@ -218,7 +221,9 @@ def reconstruct(
     with writing_database(db_path):
         ids = frame_image_ids(db_path)
         t = time.perf_counter()
-        poses, model_report = merge_models(models, ids, camera, frame_numbers)
+        poses, model_report = merge_models(
+            models, ids, camera, frame_numbers, conf.camera_per_image
+        )
         timings["merging"] = time.perf_counter() - t
         missing = sorted(set(frame_numbers.tolist()) - set(ids))
         if missing:
@@ -276,7 +281,7 @@ def reconstruct(
                 if extended:  # the grown model first, the mapper's after it for what it lost
                     t = time.perf_counter()
                     poses, merge_report = merge_models(
-                        [*extended, *models], ids, camera, frame_numbers
+                        [*extended, *models], ids, camera, frame_numbers, conf.camera_per_image
                     )
                     poses, report["localization"] = localize_unregistered(
                         poses, db_path, conf, matched

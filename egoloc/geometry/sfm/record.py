@@ -8,7 +8,9 @@ mapper), ``"localized"`` (posed afterwards against the map) or ``"none"`` (no po
 localised frames, the inlier ratio of its correspondences. A pose that a check could not
 verify (:mod:`egoloc.geometry.sfm.verify`) keeps its values but is listed in ``unverified``
 with the reason; :meth:`ClipPoses.trusted` drops such poses before anything answers from
-them.
+them. A clip's frames share one camera (``camera``); images posed each with their own
+intrinsics (a folder of photos, ``SfMConfig.camera_per_image``) keep them in
+``frame_cameras``, and :meth:`ClipPoses.camera_of` gives any frame's.
 
 While a result is assembled, each posed frame is a :class:`PosedFrame`;
 :func:`assemble_poses` packs them into a :class:`ClipPoses` and :func:`posed_frames` unpacks
@@ -73,6 +75,8 @@ class ClipPoses:
         settings_hash: fingerprint of the settings and inputs that produced it.
         unverified: posed frames whose pose could not be verified, by frame number, with why
             (in words); :meth:`trusted` unposes them.
+        frame_cameras: the intrinsics of posed frames that have their own, by frame number
+            (empty when every frame has ``camera``'s).
     """
 
     camera: Camera | None
@@ -96,6 +100,7 @@ class ClipPoses:
     report: dict[str, Any] = field(default_factory=dict)
     settings_hash: str = ""
     unverified: dict[int, str] = field(default_factory=dict)
+    frame_cameras: dict[int, Camera] = field(default_factory=dict)
 
     @classmethod
     def unposed(
@@ -154,6 +159,10 @@ class ClipPoses:
         if i >= len(self.frame_numbers) or self.frame_numbers[i] != frame_number:
             raise KeyError(f"frame {frame_number} is not a frame of this clip")
         return i
+
+    def camera_of(self, frame_number: int) -> Camera | None:
+        """The intrinsics of a frame: its own when it has them, else the clip's ``camera``."""
+        return self.frame_cameras.get(int(frame_number), self.camera)
 
     def pose(self, frame_number: int) -> np.ndarray | None:
         """The ``T_world_cam`` of a frame, shape ``(4, 4)``, or ``None`` without a pose."""
@@ -240,6 +249,7 @@ class ClipPoses:
             "report": self.report,
             "settings_hash": self.settings_hash,
             "unverified": {str(fn): why for fn, why in sorted(self.unverified.items())},
+            "frame_cameras": {str(fn): c.to_dict() for fn, c in sorted(self.frame_cameras.items())},
             "summary": self.summary(),
         }
         path = directory / POSES_JSON
@@ -301,6 +311,11 @@ class ClipPoses:
             for k, v in unverified.items()
         ):
             raise InputError(meta_path, "unverified", "an object of frame number -> reason")
+        frame_cameras = meta.get("frame_cameras") or {}
+        if not isinstance(frame_cameras, dict) or not all(
+            isinstance(k, str) and k.lstrip("-").isdigit() for k in frame_cameras
+        ):
+            raise InputError(meta_path, "frame_cameras", "an object of frame number -> camera")
         return cls(
             camera=None if camera is None else Camera.from_dict(camera, f"{meta_path}: camera"),
             frame_numbers=fn,
@@ -323,6 +338,10 @@ class ClipPoses:
             report=dict(meta.get("report") or {}),
             settings_hash=str(meta.get("settings_hash", "")),
             unverified={int(k): v for k, v in unverified.items()},
+            frame_cameras={
+                int(k): Camera.from_dict(v, f"{meta_path}: frame_cameras: {k}")
+                for k, v in frame_cameras.items()
+            },
         )
 
 
@@ -336,6 +355,7 @@ _PER_FRAME = (
     "obs_pixels",
     "obs_point_ids",
     "obs_keypoints",
+    "frame_cameras",
 )
 
 
@@ -351,6 +371,7 @@ class PosedFrame:
         pixels: their pixels, shape ``(M, 2)``.
         point_ids: the points they see, indices into the result's points, shape ``(M,)``.
         inlier_ratio: inliers over correspondences (localised frames), else NaN.
+        camera: its own intrinsics, ``None`` when it has the clip's.
     """
 
     T_world_cam: np.ndarray
@@ -360,6 +381,7 @@ class PosedFrame:
     pixels: np.ndarray
     point_ids: np.ndarray
     inlier_ratio: float = float("nan")
+    camera: Camera | None = None
 
 
 def assemble_poses(
@@ -390,6 +412,8 @@ def assemble_poses(
         out.model_id[i] = p.model_id
         out.num_inliers[i] = len(p.point_ids)
         out.inlier_ratio[i] = p.inlier_ratio
+        if p.camera is not None:
+            out.frame_cameras[int(fn)] = p.camera
         counts[i] = len(p.point_ids)
         kp.append(p.keypoints)
         px.append(p.pixels)
@@ -429,5 +453,6 @@ def posed_frames(poses: ClipPoses) -> dict[int, PosedFrame]:
             poses.obs_pixels[sl].copy(),
             poses.obs_point_ids[sl].copy(),
             float(poses.inlier_ratio[i]),
+            poses.frame_cameras.get(int(fn)),
         )
     return records

@@ -3,7 +3,8 @@ refuses, with the reason, in ``ClipPoses.unverified``; :meth:`ClipPoses.trusted`
 before anything answers from them.
 
 A pose is checked against the sparse points it observes (its 2D-3D inliers, reprojected
-through its own pose and the clip's camera, pixels as in :mod:`egoloc.geometry.camera`):
+through its own pose and intrinsics (``ClipPoses.camera_of``), pixels as in
+:mod:`egoloc.geometry.camera`):
 
 * support: at least ``SfMConfig.verify_min_points`` observed points;
 * spread: its observations occupy at least ``SfMConfig.verify_min_cells`` cells of a 4x4 grid
@@ -51,12 +52,12 @@ class PoseFit:
 
 def pose_fits(poses: ClipPoses) -> dict[int, PoseFit]:
     """The :class:`PoseFit` of every posed frame, by frame number (empty without a camera)."""
-    camera = poses.camera
     out: dict[int, PoseFit] = {}
-    if camera is None:
-        return out
     for i in np.flatnonzero(poses.posed):
         fn = int(poses.frame_numbers[i])
+        camera = poses.camera_of(fn)
+        if camera is None:
+            continue
         pixels, ids = poses.observations(fn)
         if not len(ids):
             out[fn] = PoseFit(0, float("nan"), 0)
