@@ -22,6 +22,8 @@ Several processes: ``--trainer.devices N --trainer.strategy ddp`` (GPUs with NCC
 processes with gloo; ``--trainer.num_nodes`` for several machines). Each process fills its share
 of the feature cache, trains on its part of each epoch and validates its part of the frames,
 whose figures are pooled; one checkpoint is written, and ``--ckpt_path`` resumes the same way.
+A process that fails (a bad file, a damaged cache entry) ends them all: one line naming the
+file, ``process R of N:`` before it, and status 1 (:class:`EndTogether`).
 Refused with one line: ``ddp_spawn``, ``ddp_notebook`` and the other strategies that spawn or
 fork their processes, and more devices than the machine has (on a CPU, one process per core).
 Mixed precision: ``--trainer.precision bf16-mixed`` (a CPU, recent GPUs) or ``16-mixed`` (GPUs);
@@ -37,10 +39,14 @@ from __future__ import annotations
 
 import logging
 import os
+import subprocess
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
+from lightning import LightningModule, Trainer
+from lightning.pytorch.callbacks import Callback
 from lightning.pytorch.cli import ArgsType, LightningCLI
 
 from egoloc.cli import setup_logging
@@ -171,6 +177,57 @@ class _CLI(LightningCLI):
         trainer.callbacks.append(VQ2DTestMetrics(sources, work, default_peaks()))
 
 
+class EndTogether(Callback):
+    """Ends the processes of a run together when one of them fails (``ddp`` starts the others
+    from process 0 by running this script again; they wait for each other in collectives).
+
+    :meth:`on_exception` records where the failure is: this process's rank and the processes
+    it started. :func:`main` then writes the failure's one line, ``process R of N:`` before it,
+    and process 0 ends the others at once: left alone they would wait for it in a collective
+    (NCCL) or print the backend's traceback once it is gone (gloo). Process 0 failing because
+    another process ended first (gloo: "Connection closed by peer") ends with status 1 and
+    nothing more: the other has written why. A process other than 0 failing first ends the
+    run by ending itself: gloo fails process 0 at its next collective, and Lightning kills it
+    within 5 s otherwise (its observer of the processes it started).
+    """
+
+    def __init__(self) -> None:
+        self.rank = 0
+        self.world_size = 1
+        self.started: list[subprocess.Popen[bytes]] = []
+
+    def on_exception(
+        self, trainer: Trainer, pl_module: LightningModule, exception: BaseException
+    ) -> None:
+        self.rank, self.world_size = trainer.global_rank, trainer.world_size
+        self.started = list(getattr(trainer.strategy.launcher, "procs", []))
+
+    def where(self) -> str:
+        """``"process R of N: "`` when the failure was in a run of several processes."""
+        return f"process {self.rank} of {self.world_size}: " if self.world_size > 1 else ""
+
+    def another_failed(self, grace: float = 5.0) -> bool:
+        """Whether a process this one started has ended with a non-zero status (each is given
+        until ``grace`` seconds from now to end: one that failed is ending)."""
+        deadline = time.monotonic() + grace
+        for proc in self.started:
+            try:
+                if proc.wait(timeout=max(deadline - time.monotonic(), 0.0)) != 0:
+                    return True
+            except subprocess.TimeoutExpired:
+                continue
+        return False
+
+    def end_others(self) -> None:
+        """Kill the processes this one started and wait for their end (SIGKILL: one blocked in
+        a collective does not end on SIGTERM)."""
+        for proc in self.started:
+            if proc.poll() is None:
+                proc.kill()
+        for proc in self.started:
+            proc.wait()
+
+
 def _egoloc_error(error: BaseException | None) -> EgolocError | None:
     """The :class:`EgolocError` behind ``error``: itself, or the one jsonargparse was handling
     when it raised its own error (a config dataclass refusing a value while being built)."""
@@ -180,15 +237,27 @@ def _egoloc_error(error: BaseException | None) -> EgolocError | None:
 
 
 def main(args: ArgsType = None) -> None:
-    """Run the Lightning CLI; a bad input ends with one line, not a traceback."""
+    """Run the Lightning CLI; a bad input ends with one line, not a traceback, and under
+    several processes ends them all (:class:`EndTogether`)."""
     setup_logging()
+    together = EndTogether()
     try:
-        _CLI(SiameseModule, VQ2DDataModule, args=args, save_config_kwargs={"overwrite": True})
-    except (EgolocError, ValueError) as e:
-        cause = _egoloc_error(e)
-        if cause is None:
+        _CLI(
+            SiameseModule,
+            VQ2DDataModule,
+            args=args,
+            save_config_kwargs={"overwrite": True},
+            trainer_defaults={"callbacks": [together]},
+        )
+    except Exception as e:
+        cause = _egoloc_error(e) if isinstance(e, EgolocError | ValueError) else None
+        if cause is not None:
+            sys.stderr.write(f"train.py: error: {together.where()}{cause}\n")
+        elif not together.another_failed():  # a bug: its traceback, once the others are ended
+            together.end_others()
             raise
-        sys.exit(f"train.py: error: {cause}")
+        together.end_others()  # (another failed first: it has written why)
+        sys.exit(1)
 
 
 if __name__ == "__main__":

@@ -6,9 +6,12 @@ from __future__ import annotations
 import csv
 import dataclasses
 import importlib.util
+import os
 import re
+import signal
 import subprocess
 import sys
+import time
 import warnings
 from pathlib import Path
 
@@ -17,6 +20,7 @@ import pytest
 import torch
 import yaml
 from lightning import Trainer
+from torch.utils.data import DistributedSampler
 
 from egoloc.errors import InputError
 from egoloc.models.datamodule import VQ2DDataModule
@@ -128,11 +132,14 @@ def test_a_test_run_logs_the_official_vq2d_metrics(tiny_world, tiny_configs, tmp
         ("--trainer.strategy=ddp_notebook", 'trainer: strategy: expected "ddp" or "auto"'),
     ],
 )
-def test_a_refused_setting_is_one_line(tiny_world, tiny_configs, tmp_path, flag, message):
+def test_a_refused_setting_is_one_line(tiny_world, tiny_configs, tmp_path, capsys, flag, message):
     cfg = write_config(tmp_path, tiny_world, *tiny_configs)
+    capsys.readouterr()
     with pytest.raises(SystemExit) as exit_:
         train_main()(["validate", "--config", str(cfg), flag])
-    assert str(exit_.value).startswith("train.py: error: ") and message in str(exit_.value)
+    assert exit_.value.code == 1
+    errors = [e for e in capsys.readouterr().err.splitlines() if e.startswith("train.py: error: ")]
+    assert len(errors) == 1 and message in errors[0], errors
 
 
 @pytest.mark.slow
@@ -384,18 +391,43 @@ def test_each_evaluated_frame_is_counted_in_its_own_size_group(tiny_world, tiny_
 FILLED = re.compile(r"feature cache: (\d+) frames \((\d+) computed here, process (\d+) of (\d+)")
 
 
-def ddp_fit(config: Path, *flags: str) -> dict[int, tuple[int, int]]:
+def ddp_run(config: Path, *flags: str, timeout: float = 900) -> subprocess.CompletedProcess:
     """``train.py fit`` on two CPU processes (gloo); DDP starts the second by running the
-    script again, so it cannot run inside pytest's process. Returns per process the training
-    frames and those it ran the detector on (from its log line)."""
-    run = subprocess.run(
+    script again, so it cannot run inside pytest's process. The run is the leader of its own
+    process group: past ``timeout`` the whole group is killed (no process is left behind) and
+    the test fails; on return the group is checked to be empty within 10 s."""
+    proc = subprocess.Popen(
         [sys.executable, str(REPO / "train.py"), "fit", "--config", str(config)]
         + ["--trainer.devices", "2", "--trainer.strategy", "ddp", *flags],
         cwd=REPO,
-        capture_output=True,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
         text=True,
-        timeout=900,
+        start_new_session=True,
     )
+    try:
+        stdout, stderr = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        stdout, stderr = proc.communicate()
+        pytest.fail(f"train.py under DDP still running after {timeout} s:\n{stderr[-4000:]}")
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline:
+        try:
+            os.killpg(proc.pid, 0)
+        except ProcessLookupError:
+            break
+        time.sleep(0.2)
+    else:
+        os.killpg(proc.pid, signal.SIGKILL)
+        pytest.fail("a process of the DDP run was left running after it returned")
+    return subprocess.CompletedProcess(proc.args, proc.returncode, stdout, stderr)
+
+
+def ddp_fit(config: Path, *flags: str) -> dict[int, tuple[int, int]]:
+    """:func:`ddp_run`, which must succeed. Returns per process the training frames and those
+    it ran the detector on (from its log line)."""
+    run = ddp_run(config, *flags)
     assert run.returncode == 0, run.stderr[-4000:]
     found = FILLED.findall(run.stderr)
     assert {int(m[3]) for m in found} == {2}
@@ -464,6 +496,44 @@ def test_two_processes_fill_the_cache_once_and_validate_as_one(tiny_world, tiny_
     )
     assert filled == {0: (8, 4), 1: (8, 4)}
     assert torch.load(last, weights_only=True)["global_step"] == 12
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("failing", [0, 1])
+def test_a_damaged_cache_entry_read_by_one_process_ends_the_run_in_one_line(
+    tiny_world, tiny_configs, tmp_path, failing
+):
+    """One process of two reads a damaged disk-cache entry in its first step, while the other
+    is already waiting for it in the gradients' all-reduce: the run ends (every process, no
+    hang) with a non-zero status and one line naming the file, not a traceback of gloo."""
+    cache = tmp_path / "cache"
+    det, head = tiny_configs
+    torch.manual_seed(0)
+    weights = save_detector_checkpoint(tmp_path / "det.pt", ProposalNet(det))
+    cfg = write_config(
+        tmp_path,
+        tiny_world,
+        dataclasses.replace(det, weights=str(weights)),
+        head,
+        num_sanity_val_steps=0,
+        enable_progress_bar=False,
+        enable_checkpointing=False,
+    )
+    disk = ("--data.cache", "disk", "--data.cache_dir", str(cache))
+    train_main()(["fit", "--config", str(cfg), "--trainer.max_steps", "1", *disk])  # filled
+    entries = {int(p.stem): p for p in cache.glob("gt-*/*.pt")}
+    # the samples the failing process reads in the first epoch (Lightning's sampler, seed 0)
+    share = DistributedSampler(range(len(entries)), num_replicas=2, rank=failing, seed=0)
+    damaged = [entries[i] for i in share]
+    for path in damaged:
+        path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    run = ddp_run(cfg, "--trainer.max_steps", "4", *disk, timeout=120)
+    assert run.returncode != 0
+    assert "Traceback" not in run.stderr, run.stderr[-4000:]
+    errors = [line for line in run.stderr.splitlines() if line.startswith("train.py: error:")]
+    assert len(errors) == 1, run.stderr[-4000:]
+    assert f"process {failing} of 2" in errors[0]
+    assert any(str(path) in errors[0] for path in damaged), errors[0]
 
 
 @pytest.mark.slow
