@@ -5,8 +5,8 @@ commands (a benchmark, not a test).
 For each scan folder under ``--renderings`` (a ``geo.txt`` and its images):
 
 * ``ours``: :func:`egoloc.geometry.sfm.folder.pose_folder` as ``egoloc poses --geo`` runs it
-  (unknown intrinsics, SIMPLE_RADIAL, every pair matched, a robust Sim3 per model, every pose
-  checked);
+  (unknown intrinsics, SIMPLE_RADIAL, a camera per image, every pair matched, a robust Sim3 per
+  model, every pose checked);
 * ``peer`` (``--peer``, Debian's ``colmap`` package, 3.8): EgoLoc's commands as its
   ``register_colmap_to_matterport.py`` calls them, with an unordered matcher in place of its
   vocabulary tree (none can be downloaded here): ``feature_extractor`` (CPU SIFT, COLMAP's
@@ -228,7 +228,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--scans", nargs="*", help="only these scan folders (names), in this order")
     args = p.parse_args(argv)
     setup_logging()
-    conf = SfMConfig(camera_model="SIMPLE_RADIAL", matching="unordered",
+    conf = SfMConfig(camera_model="SIMPLE_RADIAL", camera_per_image=True, matching="unordered",
                      max_image_size=args.max_image_size, num_threads=args.threads,
                      seed=args.seed)  # fmt: skip
     folders = sorted(d for d in args.renderings.iterdir() if (d / "geo.txt").is_file())
