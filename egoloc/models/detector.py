@@ -433,9 +433,10 @@ def load_detector_weights(net: ProposalNet, weights: str | None) -> str:
 def save_detector_checkpoint(
     path: str | os.PathLike[str], net: ProposalNet, half: bool = True, **extra: Any
 ) -> Path:
-    """Write ``net``'s backbone and RPN (fp16 by default) with its config, atomically."""
+    """Write ``net``'s backbone and RPN (fp16 by default, on the CPU whatever ``net``'s device)
+    with its config, atomically."""
     state = {
-        k: (v.half() if half and v.is_floating_point() else v).clone()
+        k: (v.half() if half and v.is_floating_point() else v).cpu().clone()
         for k, v in net.state_dict().items()
         if k.startswith(("backbone.", "rpn.")) and not k.endswith("num_batches_tracked")
     }

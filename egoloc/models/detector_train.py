@@ -32,8 +32,9 @@ import argparse
 import dataclasses
 import logging
 import math
+import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -121,7 +122,7 @@ class FrameTargets:
 
 
 def load_frames(
-    datasets: list[str | Path], min_visible: float, min_side: float, every: int = 1
+    datasets: Sequence[str | Path], min_visible: float, min_side: float, every: int = 1
 ) -> list[FrameTargets]:
     """Every ``every``-th frame of every clip of synthetic worlds, with its visible objects."""
     from egoloc.data.synthetic.truth import load_clip_truth  # the synthetic world is optional
@@ -212,22 +213,23 @@ def _sides(box: np.ndarray) -> tuple[float, float]:
 def proposal_recall(
     net: ProposalNet, frames: list[FrameTargets], iou_threshold: float = 0.5, batch_size: int = 4
 ) -> float:
-    """Fraction of target boxes covered (IoU >= threshold) by one of the K proposals."""
+    """Fraction of target boxes covered (IoU >= threshold) by one of the K proposals (the
+    frames run on the device of ``net``)."""
     was_training = net.training
     net.eval()
+    device = next(net.parameters()).device
     hit = total = 0
     with torch.no_grad():
         for start in range(0, len(frames), batch_size):
             chunk = frames[start : start + batch_size]
-            _, _, boxes, _ = net.propose([image_to_tensor(f.image) for f in chunk])
+            _, _, boxes, _ = net.propose([image_to_tensor(f.image).to(device) for f in chunk])
             for f, b in zip(chunk, boxes, strict=True):
                 if len(f.boxes) == 0:
                     continue
                 total += len(f.boxes)
                 if len(b):
-                    hit += int(
-                        (box_iou(torch.from_numpy(f.boxes), b).max(1).values >= iou_threshold).sum()
-                    )
+                    iou = box_iou(torch.from_numpy(f.boxes), b.cpu())
+                    hit += int((iou.max(1).values >= iou_threshold).sum())
     net.train(was_training)
     return hit / max(total, 1)
 
@@ -256,11 +258,13 @@ def train_detector(
     init: str | Path | None = None,
     save: Callable[[ProposalNet, dict[str, float]], object] | None = None,
     crop: CropConfig | None = None,
+    device: str | torch.device = "cpu",
 ) -> tuple[ProposalNet, dict[str, float]]:
-    """Train backbone + RPN, from scratch or from the detector checkpoint ``init`` (a further
-    round of training with a fresh schedule); return the network and its figures.
-    ``save(net, figures)`` is called every ``cfg.save_every`` steps; ``crop`` is the visual
-    crop preprocessing of the appearance loss (the head's settings)."""
+    """Train backbone + RPN on ``device``, from scratch or from the detector checkpoint
+    ``init`` (a further round of training with a fresh schedule); return the network (on
+    ``device``) and its figures. ``save(net, figures)`` is called every ``cfg.save_every``
+    steps; ``crop`` is the visual crop preprocessing of the appearance loss (the head's
+    settings)."""
     if cfg.rpn_only and init is None:
         raise InputError("detector training", "init", "a checkpoint whose RPN to train", None)
     if cfg.rpn_only and cfg.appearance_weight > 0:
@@ -279,7 +283,8 @@ def train_detector(
     crop = crop or CropConfig()
     n_ids = 1 + max((int(f.ids.max()) for f in train if len(f.ids)), default=0)
     # training only: instances from their p3 features, in the frame and as visual crops
-    classifier = nn.Linear(config.fpn_channels * config.roi_size**2, n_ids)
+    classifier = nn.Linear(config.fpn_channels * config.roi_size**2, n_ids).to(device)
+    net.to(device)
     trained = net.rpn if cfg.rpn_only else net
     params = [*trained.parameters(), *classifier.parameters()]
     opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
@@ -291,14 +296,14 @@ def train_detector(
         return 0.5 * (1 + math.cos(math.pi * t))
 
     sched = torch.optim.lr_scheduler.LambdaLR(opt, factor)
-    mean = torch.tensor(net.transform.image_mean)[:, None, None]
-    std = torch.tensor(net.transform.image_std)[:, None, None]
+    mean = torch.tensor(net.transform.image_mean, device=device)[:, None, None]
+    std = torch.tensor(net.transform.image_std, device=device)[:, None, None]
     start = time.perf_counter()
     bar = tqdm(range(cfg.steps), desc="training detector")
     smooth = None
     for step in bar:
         picks = rng.integers(0, len(train), size=cfg.batch_size)
-        samples = [_sample(train[i], cfg, rng) for i in picks]
+        samples = [tuple(t.to(device) for t in _sample(train[i], cfg, rng)) for i in picks]
         x = torch.stack([(s[0] - mean) / std for s in samples])
         images = ImageList(x, [tuple(x.shape[-2:])] * len(samples))
         with torch.set_grad_enabled(not cfg.rpn_only):
@@ -311,8 +316,8 @@ def train_detector(
             ids = [torch.cat([s[2] for s in samples])]
             crops, crop_ids = _crop_views([train[i] for i in picks], crop, cfg.batch_size * 2, rng)
             if len(crops):
-                feats.append(net.crop_features(crops))
-                ids.append(crop_ids)
+                feats.append(net.crop_features(crops.to(device)))
+                ids.append(crop_ids.to(device))
             feats_all, ids_all = torch.cat(feats), torch.cat(ids)
             if len(ids_all):
                 logits = classifier(feats_all.flatten(1))
@@ -390,18 +395,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=int, default=2, help="torch CPU threads")
 
 
-def run(args: argparse.Namespace) -> int:
-    torch.set_num_threads(args.threads)
-    config, crop = configs_from_yaml(args.config)
-    fields = dataclasses.fields(DetectorTraining)
-    cfg = DetectorTraining(**{f.name: getattr(args, f.name) for f in fields})
-    train = load_frames(args.data, cfg.min_visible, cfg.min_side, cfg.every)
-    val = load_frames(args.val, cfg.min_visible, cfg.min_side) if args.val else None
-    log.info("training frames: %d (%d boxes)", len(train), sum(len(f.boxes) for f in train))
+def train_round(
+    config: DetectorConfig,
+    cfg: DetectorTraining,
+    train: list[FrameTargets],
+    val: list[FrameTargets] | None,
+    out: str | Path,
+    init: str | Path | None = None,
+    crop: CropConfig | None = None,
+    device: str | torch.device = "cpu",
+) -> tuple[Path, dict[str, float]]:
+    """One round of :func:`train_detector`, written to ``out`` every ``cfg.save_every`` steps
+    and at its end; the checkpoint keeps the history of ``init``'s rounds before its own
+    (``training_rounds``) and the total steps and seconds over all of them (``figures``).
+    Returns the file and the round's figures."""
     rounds = [dataclasses.asdict(cfg)]
     seconds_before = 0.0
-    if args.init is not None:  # keep the history: total steps and seconds over every round
-        before, _ = read_checkpoint(Path(args.init))
+    if init is not None:  # keep the history: total steps and seconds over every round
+        before, _ = read_checkpoint(Path(init))
         rounds = before.get("training_rounds", [before.get("training", {})]) + rounds
         seconds_before = before.get("figures", {}).get("train_seconds", 0.0)
 
@@ -410,9 +421,99 @@ def run(args: argparse.Namespace) -> int:
         figures["steps"] = sum(r.get("steps", 0) for r in rounds[:-1]) + figures.get(
             "steps_done", cfg.steps
         )
-        return save_detector_checkpoint(args.out, net, training_rounds=rounds, figures=figures)
+        return save_detector_checkpoint(out, net, training_rounds=rounds, figures=figures)
 
-    net, figures = train_detector(config, train, cfg, val, args.init, save, crop)
-    out = save(net, figures)
+    net, figures = train_detector(config, train, cfg, val, init, save, crop, device)
+    return save(net, figures), figures
+
+
+@dataclass
+class DetectorRecipe:
+    """A detector trained in rounds on synthetic worlds, each round from the one before (the
+    first from scratch): what ``train.py fit`` trains first when ``model.detector.weights``
+    names a missing file (``detector_training`` in ``configs/train_synthetic_gpu.yaml``).
+
+    Args:
+        train: synthetic world folders it trains on.
+        val: synthetic world folders of its proposal-recall check (may be none).
+        rounds: the rounds' settings, in order.
+    """
+
+    train: list[str] = dataclasses.field(default_factory=list)
+    val: list[str] = dataclasses.field(default_factory=list)
+    rounds: list[DetectorTraining] = dataclasses.field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        self.rounds = [
+            r if isinstance(r, DetectorTraining) else DetectorTraining(**r) for r in self.rounds
+        ]
+        if not self.train:
+            raise InputError("detector_training", "train", "synthetic world folders", self.train)
+        if not self.rounds:
+            raise InputError("detector_training", "rounds", "one round or more", self.rounds)
+
+    def trained(self, path: Path) -> None:
+        """Refuse a detector file that these rounds did not make (another detector, other
+        rounds, or one cut short: its ``training_rounds`` differ).
+
+        Raises:
+            InputError: naming the file.
+        """
+        data, _ = read_checkpoint(path)
+        have = data.get("training_rounds")
+        if have != [dataclasses.asdict(r) for r in self.rounds]:
+            steps = None if have is None else [r.get("steps") for r in have]
+            raise InputError(
+                path,
+                "training_rounds",
+                "a detector the rounds of detector_training made (steps "
+                f"{[r.steps for r in self.rounds]}; delete the file to train it with them)",
+                f"steps {steps}" if steps is not None else None,
+            )
+
+
+def train_rounds(
+    config: DetectorConfig,
+    recipe: DetectorRecipe,
+    out: str | Path,
+    crop: CropConfig | None = None,
+    device: str | torch.device = "cpu",
+) -> Path:
+    """Train the detector of ``recipe`` (architecture ``config``) on ``device`` and write it to
+    ``out``: the rounds are written to ``<out>.part``, renamed onto ``out`` once the last is
+    done, so ``out`` is never a detector cut short (a killed run starts again from the first
+    round)."""
+    out = Path(out)
+    partial = out.with_name(out.name + ".part")
+    loaded: dict[tuple[float, float, int], list[FrameTargets]] = {}
+    val = (
+        load_frames(recipe.val, recipe.rounds[0].min_visible, recipe.rounds[0].min_side)
+        if recipe.val
+        else None
+    )
+    for i, cfg in enumerate(recipe.rounds):
+        key = (cfg.min_visible, cfg.min_side, cfg.every)
+        if key not in loaded:
+            loaded[key] = load_frames(recipe.train, *key)
+        log.info(
+            "detector round %d of %d: %d steps on %s", i + 1, len(recipe.rounds), cfg.steps, device
+        )
+        _, figures = train_round(
+            config, cfg, loaded[key], val, partial, partial if i else None, crop, device
+        )
+    os.replace(partial, out)
+    log.info("detector written to %s: %s", out, figures)
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    torch.set_num_threads(args.threads)
+    config, crop = configs_from_yaml(args.config)
+    fields = dataclasses.fields(DetectorTraining)
+    cfg = DetectorTraining(**{f.name: getattr(args, f.name) for f in fields})
+    train = load_frames(args.data, cfg.min_visible, cfg.min_side, cfg.every)
+    val = load_frames(args.val, cfg.min_visible, cfg.min_side) if args.val else None
+    log.info("training frames: %d (%d boxes)", len(train), sum(len(f.boxes) for f in train))
+    out, figures = train_round(config, cfg, train, val, args.out, args.init, crop)
     print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB): {figures}")
     return 0
