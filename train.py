@@ -37,6 +37,7 @@ first.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import os
 import subprocess
@@ -47,7 +48,7 @@ from typing import Any
 
 from lightning import LightningModule, Trainer
 from lightning.pytorch.callbacks import Callback
-from lightning.pytorch.cli import ArgsType, LightningCLI
+from lightning.pytorch.cli import ArgsType, LightningArgumentParser, LightningCLI
 
 from egoloc.cli import setup_logging
 from egoloc.data.ego4d.vq2d import load_vq2d
@@ -55,7 +56,9 @@ from egoloc.data.validate import validate_vq2d
 from egoloc.data.vq2d import VQ2DSource
 from egoloc.errors import EgolocError, InputError
 from egoloc.models.datamodule import VQ2DDataModule
-from egoloc.models.module import SiameseModule
+from egoloc.models.detector import DetectorConfig
+from egoloc.models.detector_train import DetectorRecipe, train_rounds
+from egoloc.models.module import CropConfig, SiameseModule
 from egoloc.pipeline import default_peaks
 from egoloc.retrieval.evaluate import VQ2DTestMetrics
 
@@ -99,6 +102,42 @@ def check_data(data: VQ2DDataModule, splits: tuple[str, ...], worlds: Path = WOR
             reports.append(report)
         if reports and usable == 0:
             reports[0].refuse(f"training ({split} split: no usable query)")
+
+
+def make_missing_detector(
+    recipe: DetectorRecipe, detector: DetectorConfig, crop: CropConfig, accelerator: Any
+) -> None:
+    """Train the detector of ``recipe`` (architecture ``detector``, the appearance loss's crops
+    ``crop``) when ``detector.weights`` names a missing file, on the device ``accelerator``
+    names (its first GPU, or the CPU), after making its missing synthetic worlds
+    (:func:`make_missing_world`); an existing file must be the one these rounds made.
+
+    Raises:
+        InputError: ``weights`` is not a file path, or the file was made otherwise.
+    """
+    import torch
+
+    weights = detector.weights
+    if weights is None or weights == "coco" or weights.startswith("asset:"):
+        raise InputError(
+            "model.detector", "weights", "a file path for detector_training to write", weights
+        )
+    path = Path(weights)
+    if path.is_file():
+        recipe.trained(path)
+        return
+    for spec in [*recipe.train, *recipe.val]:
+        make_missing_world(spec)
+    gpu = accelerator in ("gpu", "cuda") or (accelerator == "auto" and torch.cuda.is_available())
+    log.info("%s is missing: training it (detector_training, %d rounds)", path, len(recipe.rounds))
+    train_rounds(
+        dataclasses.replace(detector, weights=None), recipe, path, crop, "cuda" if gpu else "cpu"
+    )
+
+
+def _settings(section: Any) -> dict[str, Any]:
+    """A parsed config section (a jsonargparse Namespace, or a dict) as a dict."""
+    return section.as_dict() if hasattr(section, "as_dict") else dict(section)
 
 
 PROCESS_STARTS = ("spawn", "fork", "forkserver")
@@ -155,10 +194,28 @@ class _CLI(LightningCLI):
     :func:`check_data` before the run; a test run also gets the official VQ2D metrics
     (:class:`egoloc.retrieval.evaluate.VQ2DTestMetrics`)."""
 
+    def add_arguments_to_parser(self, parser: LightningArgumentParser) -> None:
+        parser.add_argument(
+            "--detector_training",
+            type=DetectorRecipe | None,
+            default=None,
+            help="fit: train the detector first when model.detector.weights names a missing "
+            "file (egoloc.models.detector_train.DetectorRecipe)",
+        )
+
     def before_instantiate_classes(self) -> None:
         config = self.config[self.subcommand] if self.subcommand else self.config
         trainer = config["trainer"]
         check_trainer(trainer["accelerator"], trainer["devices"], trainer["strategy"])
+        recipe = config.get("detector_training")
+        if self.subcommand == "fit" and recipe is not None:
+            model = config["model"]
+            make_missing_detector(
+                DetectorRecipe(**_settings(recipe)),
+                DetectorConfig(**_settings(model["detector"])),
+                CropConfig(**_settings(model["crop"])),
+                trainer["accelerator"],
+            )
 
     def before_fit(self) -> None:
         check_data(self.datamodule, ("train", "val"))

@@ -1,12 +1,31 @@
-# A wider Siamese head on the synthetic world, on one GPU (the CPU recipe's detector and worlds:
-# configs/train_synthetic_cpu.yaml). Make the worlds beforehand on a CPU (the egoloc synth lines
-# of configs/synthetic_worlds.yaml), then, on the GPU machine:
-# python train.py fit --config configs/train_synthetic_gpu.yaml
-# Sized for under 10 minutes of one GPU's time (not yet timed on one: none was lent when it was
-# written): the cache fill runs the detector once over the training frames, then 3000 steps of
-# 64 samples x 257 RoIs train the head alone.
-# Several GPUs: --trainer.devices N --trainer.strategy ddp (the batch is per GPU).
-# CI runs it on CPU: --trainer.accelerator cpu --trainer.fast_dev_run 1 (tests/models/test_module.py).
+# The GPU round: a wider detector, then a wider Siamese head on its frozen features, on the
+# synthetic world, on one GPU, in one command. Make the worlds beforehand on a CPU:
+#   egoloc synth --out work/synthetic/train --seed 1000 --scenes 10 --clips-per-scene 2 \
+#       --frames 150 --queries-per-clip 8 --difficulty medium --size 480x360 --renderings 0
+#   egoloc synth --out work/synthetic/train2 --seed 1001 --scenes 10 --clips-per-scene 2 \
+#       --frames 150 --queries-per-clip 16 --difficulty medium --size 480x360 --renderings 0
+#   egoloc synth --out work/synthetic/val --seed 2000 --scenes 2 --clips-per-scene 1 \
+#       --frames 100 --queries-per-clip 8 --difficulty medium --size 480x360 --renderings 0
+#   (the detector's worlds, egoloc/assets/README.md step 1) and the head's, train3 and val2 (the
+#   egoloc synth lines of configs/synthetic_worlds.yaml; train.py makes those two if missing),
+# then, on the GPU machine:
+#   python train.py fit --config configs/train_synthetic_gpu.yaml
+# model.detector.weights names a missing file, so detector_training trains it first (its rounds
+# on the GPU, written to the file once the last is done; a later run reuses it, and refuses a
+# file other rounds made), then the head trains on it, as the CPU recipe does by hand
+# (egoloc/assets/README.md, steps 2 and 3).
+#
+# Time, estimated, not measured: no GPU was lent when this was written (2026-12-25). Detector:
+# 3000 steps of 16 crops of 256 px through ResNet-18-D (layers 1-3, 3.5 M parameters with the
+# FPN and RPN), a few tens of milliseconds a step, most of it the crops' sampling on the CPU:
+# about 2-3 minutes, plus about 1 minute reading the 3000 frames. Head: the cache fill runs the
+# detector once over train3's 600 training frames (under a minute), then 3000 steps of
+# 64 samples x 257 RoIs train the head alone (a few minutes). Under 10 minutes of one GPU's time
+# in all, to be measured when one is lent (benchmarks/training.py then gives the figures).
+# Several GPUs: --trainer.devices N --trainer.strategy ddp (the batch is per GPU; process 0
+# trains the detector before the others start).
+# CI runs the one command on CPU, shortened: tests/models/test_module.py
+# (test_the_gpu_round_trains_its_detector_then_the_head).
 seed_everything: 0
 trainer:
   accelerator: gpu
@@ -40,22 +59,45 @@ trainer:
     - class_path: lightning.pytorch.callbacks.LearningRateMonitor
       init_args:
         logging_interval: step
+# the detector, trained first when model.detector.weights is missing (DetectorRecipe): the CPU
+# recipe's rounds (egoloc/assets/README.md step 2) in two, with 4x the crops a step
+detector_training:
+  train: [work/synthetic/train, work/synthetic/train2]
+  val: [work/synthetic/val]
+  rounds:
+    - steps: 1000  # the RPN first: the appearance loss comes in once proposals exist
+      batch_size: 16
+      lr: 0.002
+      warmup_steps: 100
+      appearance_weight: 0.0
+      every: 2
+      save_every: 500
+      seed: 1
+    - steps: 2000
+      batch_size: 16
+      lr: 0.001
+      warmup_steps: 20
+      fg_iou: 0.5
+      appearance_weight: 0.5
+      every: 2
+      save_every: 500
+      seed: 2
 model:
-  detector:
-    backbone: timm:resnet10t
-    weights: asset:detector_synthetic.pt
+  detector:  # the CPU detector's anchors and frame size, twice its FPN width, a deeper backbone
+    backbone: timm:resnet18d
+    weights: work/detector_synthetic_gpu.pt
     num_proposals: 200
     roi_size: 5
     min_size: 360
     max_size: 480
-    fpn_channels: 64
+    fpn_channels: 128
     returned_layers: [1, 2, 3]
     anchor_sizes: [8, 16, 32, 64]
     aspect_ratios: [0.5, 1.0, 2.0]
     pre_nms_top_n: 600
     nms_threshold: 0.7
-  head:  # twice the CPU head's block width and embedding
-    in_channels: 64
+  head:  # twice the CPU head's block width and embedding, on the detector's 128 channels
+    in_channels: 128
     channels: 64
     num_blocks: 4
     hidden: 1024

@@ -569,12 +569,50 @@ def test_bf16_mixed_trains_the_head_on_cpu_from_a_float16_cache(tiny_world, tiny
 
 
 @pytest.mark.slow
-def test_the_gpu_config_runs_on_cpu(tiny_world, tmp_path):
-    """configs/train_synthetic_gpu.yaml as it is (its detector, wider head, bf16-mixed), one
-    step on the CPU: what CI can check of the GPU round."""
-    train_main()(
+def test_the_gpu_round_trains_its_detector_then_the_head(tmp_path, capsys):
+    """configs/train_synthetic_gpu.yaml as it is (its wider detector and head, bf16-mixed), the
+    one command on the CPU with its rounds and steps cut to two, on a tiny synthetic world: it
+    writes a detector that loads and a head checkpoint that loads on it; the same command then
+    reuses the detector, and other rounds refuse it in one line."""
+    from egoloc.data.synthetic.export import generate_world
+    from egoloc.data.synthetic.settings import WorldSettings
+    from egoloc.models.detector import read_checkpoint
+
+    settings = WorldSettings(
+        scenes=1, clips_per_scene=1, frames=12, queries_per_clip=3, width=160, height=120,
+        renderings_per_scan=0,
+    )  # fmt: skip
+    world = generate_world(tmp_path / "world", 3, settings).root
+    weights = tmp_path / "det.pt"
+    cut = "{steps: 2, batch_size: 2, crop: 64, warmup_steps: 1, appearance_weight: %s}"
+    command = (
         ["fit", "--config", str(REPO / "configs" / "train_synthetic_gpu.yaml")]
-        + ["--trainer.accelerator", "cpu", "--trainer.fast_dev_run", "1"]
-        + ["--trainer.default_root_dir", str(tmp_path), "--data.batch_size", "4"]
-        + ["--data.train", f"[{tiny_world}]", "--data.val", f"[{tiny_world}]"]
+        + ["--trainer.accelerator", "cpu", "--trainer.max_steps", "2"]
+        + ["--trainer.val_check_interval", "2", "--trainer.limit_val_batches", "1"]
+        + ["--trainer.num_sanity_val_steps", "0", "--trainer.enable_progress_bar", "false"]
+        + ["--trainer.default_root_dir", str(tmp_path)]
+        + ["--trainer.logger.init_args.save_dir", str(tmp_path / "logs")]
+        + ["--model.detector.weights", str(weights), "--data.batch_size", "4"]
+        + ["--data.train", f"[{world}]", "--data.val", f"[{world}]"]
+        + ["--detector_training.train", f"[{world}]", "--detector_training.val", f"[{world}]"]
+    )
+    rounds = ["--detector_training.rounds", f"[{cut % 0}, {cut % 0.5}]"]
+    train_main()(command + rounds)
+    assert not weights.with_name("det.pt.part").exists()
+    recorded, _ = read_checkpoint(weights)
+    assert [r["steps"] for r in recorded["training_rounds"]] == [2, 2]
+    assert recorded["config"]["backbone"] == "timm:resnet18d"
+    last = next((tmp_path / "logs").rglob("last.ckpt"))
+    model = load_retrieval_model(last)
+    assert model.detector.config.weights == str(weights) and model.head.config.embed_dim == 512
+
+    written = weights.stat().st_mtime_ns
+    train_main()(command + rounds + ["--trainer.max_steps", "1"])  # reused, not trained again
+    assert weights.stat().st_mtime_ns == written
+    capsys.readouterr()
+    with pytest.raises(SystemExit):
+        train_main()(command + ["--detector_training.rounds", f"[{cut % 0}]"])
+    error = capsys.readouterr().err.splitlines()[-1]
+    assert error.startswith(
+        f"train.py: error: {weights}: training_rounds: expected a detector the rounds"
     )
