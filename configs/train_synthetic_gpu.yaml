@@ -24,8 +24,9 @@
 # in all, to be measured when one is lent (benchmarks/training.py then gives the figures).
 # Several GPUs: --trainer.devices N --trainer.strategy ddp (the batch is per GPU; process 0
 # trains the detector before the others start).
-# CI runs the one command on CPU, shortened: tests/models/test_module.py
-# (test_the_gpu_round_trains_its_detector_then_the_head).
+# --trainer.fast_dev_run checks the head's steps; the detector's rounds run as written (shorten
+# them with --detector_training.rounds). CI runs the one command on CPU, shortened, then with
+# --trainer.fast_dev_run: tests/models/test_module.py::test_the_gpu_round_trains_its_detector_then_the_head
 seed_everything: 0
 trainer:
   accelerator: gpu

@@ -572,8 +572,9 @@ def test_bf16_mixed_trains_the_head_on_cpu_from_a_float16_cache(tiny_world, tiny
 def test_the_gpu_round_trains_its_detector_then_the_head(tmp_path, capsys):
     """configs/train_synthetic_gpu.yaml as it is (its wider detector and head, bf16-mixed), the
     one command on the CPU with its rounds and steps cut to two, on a tiny synthetic world: it
-    writes a detector that loads and a head checkpoint that loads on it; the same command then
-    reuses the detector, and other rounds refuse it in one line."""
+    writes a detector that loads and a head checkpoint that loads on it; the same command with
+    ``--trainer.fast_dev_run`` then reuses the detector, and other rounds refuse it in one
+    line."""
     from egoloc.data.synthetic.export import generate_world
     from egoloc.data.synthetic.settings import WorldSettings
     from egoloc.models.detector import read_checkpoint
@@ -607,7 +608,7 @@ def test_the_gpu_round_trains_its_detector_then_the_head(tmp_path, capsys):
     assert model.detector.config.weights == str(weights) and model.head.config.embed_dim == 512
 
     written = weights.stat().st_mtime_ns
-    train_main()(command + rounds + ["--trainer.max_steps", "1"])  # reused, not trained again
+    train_main()(command + rounds + ["--trainer.fast_dev_run", "1"])  # reused, not trained again
     assert weights.stat().st_mtime_ns == written
     capsys.readouterr()
     with pytest.raises(SystemExit):
