@@ -36,6 +36,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import logging
+import os
 import resource
 import shutil
 import subprocess
@@ -257,6 +258,7 @@ def main(argv: list[str] | None = None) -> int:
             "wrong_m": WRONG_M,
             "peer": settings["peer"]["colmap"],
         },
+        "machine": f"{os.cpu_count()} CPU cores, load average {os.getloadavg()[0]:.1f} at the end",
         "scans": scans,
         "summary": {side: summarise(scans, side) for side in sides},
     }

@@ -172,6 +172,37 @@ BENCHMARKS: dict[str, Benchmark] = {
             ("at least", "speedup_vs_peer_at_least"),
         ),
     ),
+    "real_renderings": Benchmark(
+        "Poses of EgoLoc's real Matterport scan renderings (one folder per scan, `geo.txt` the "
+        "cameras' centres): ours beside EgoLoc's own COLMAP 3.8 commands (`peer`), centre "
+        "errors after the Sim3 over the posed unflagged images, a wrong pose is over 5 cm.",
+        "python benchmarks/real_renderings.py --renderings DIR --json {json} --max-image-size "
+        "1000 --peer",
+        (
+            ("images", "images"),
+            ("posed", "posed"),
+            ("flagged", "flagged"),
+            ("median mm", "median_error_mm"),
+            ("p90 mm", "p90_error_mm"),
+            ("max mm", "max_error_mm"),
+            ("wrong unflagged", "wrong_unflagged"),
+            ("wall s", "seconds"),
+            ("CPU s", "cpu_seconds"),
+        ),
+        lambda data: {
+            f"{scan} {side}": {
+                **figures,
+                **{
+                    key.replace("_m", "_mm"): None
+                    if figures.get(key) is None
+                    else 1000 * figures[key]
+                    for key in ("median_error_m", "p90_error_m", "max_error_m")
+                },
+            }
+            for scan, sides in data.get("scans", {}).items()
+            for side, figures in sides.items()
+        },  # fmt: skip
+    ),
     "render": Benchmark(
         "The synthetic world: rendering speed and how well pycolmap recovers a clip.",
         "python benchmarks/render.py --seed {seed} --frames {frames} --difficulty {difficulty} "
