@@ -44,6 +44,12 @@ def test_the_page_has_a_table_per_benchmark_with_its_command_and_seeds(tmp_path)
         {"variant": "clip consensus + the crop's place (default)", **_metrics(83.3, 0.15, 0.4)},
         {"variant": "network", "skipped": "no depth weights given"},
     ]})  # fmt: skip
+    figures = {"images": 25, "posed": 25, "flagged": 0, "median_error_m": 0.0006,
+               "p90_error_m": 0.0015, "max_error_m": 0.0025, "wrong_unflagged": 0,
+               "seconds": 346.5, "cpu_seconds": 90.0}  # fmt: skip
+    peer = {**figures, "posed": 0, "median_error_m": None, "cpu_seconds": None}
+    _write(data, "real_renderings_2026-12-25.json",
+           {"scans": {"scan_003": {"ours": figures, "peer": peer}}})  # fmt: skip
     _write(data, "mystery_1_2026-12-20.json", {"seed": 1, "speed": 2.5, "label": "x"})
     render = {"seed": 0, "frames": 60, "difficulty": "medium", "cpu_cores": 2}
     _write(data, "render_seed0.json", {**render, "median_center_error_rel": 0.000238})
@@ -53,7 +59,11 @@ def test_the_page_has_a_table_per_benchmark_with_its_command_and_seeds(tmp_path)
     page = out.read_text()
     # the known benchmarks in their order, the unknown one last
     heads = [line for line in page.splitlines() if line.startswith("## ")]
-    assert heads == ["## vq3d", "## ablations", "## training", "## render", "## mystery"]
+    assert heads == ["## vq3d", "## ablations", "## training", "## real_renderings", "## render",
+                     "## mystery"]  # fmt: skip
+    # a row per scan and pipeline, errors in millimetres
+    assert "| scan_003 ours | 25 | 25 | 0 | 0.600 | 1.500 | 2.500 | 0 | 346.5 | 90.0 |" in page
+    assert "| scan_003 peer | 25 | 0 | 0 | - | 1.500 | 2.500 | 0 | 346.5 | - |" in page
     # a command is the one that wrote the file: its settings read from the file
     assert (
         "2 CPU cores: `python benchmarks/render.py --seed 0 --frames 60 --difficulty medium "
