@@ -76,7 +76,8 @@ def test_fixture_scan_posed_or_flagged(tmp_path: Path, egoloc_release_dir: Path)
     poses = ClipPoses.load(out)
     assert poses.registered and poses.units == "metres"
     assert sorted(poses.frame_cameras) == list(range(28))  # a camera each, by default
-    assert all(r["focal_px"] > 0 for r in rows)
+    # the intrinsics of one camera, pooled: one focal length, the median of the images' own
+    assert len({r["focal_px"] for r in rows}) == 1 and rows[0]["focal_px"] > 0
     assert sorted(poses.unverified) == [i for i, r in enumerate(rows) if not r["verified"]]
     points, colors = read_ply(out / "scene.ply")
     assert len(points) > len(poses.points3d)  # the points and the cameras' markers

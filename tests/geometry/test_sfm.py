@@ -31,6 +31,7 @@ from egoloc.geometry.sfm.localization import (
     pair_matches,
     triangulated_correspondences,
 )
+from egoloc.geometry.sfm.mapping import focal_groups
 from egoloc.geometry.sfm.matching import choose_map_frames, map_frame_pairs, sequential_pairs
 from egoloc.geometry.sfm.record import ClipPoses, PosedFrame, assemble_poses
 from egoloc.geometry.sfm.steps import StepLog
@@ -369,6 +370,16 @@ def test_features_with_one_camera_or_a_camera_each(tmp_path, per_image: bool) ->
     assert len(cameras) == len(used) == (3 if per_image else 1)
     for cam in cameras:
         assert Camera.from_colmap(cam) == guess and not cam.has_prior_focal_length
+
+
+def test_focal_groups_split_where_focal_lengths_jump() -> None:
+    """1000 and 1020 agree within 3 % (a chain: 1029 joins through 1020), 1860 and 1870 are a
+    second camera; 1.0 % apart is one camera at 3 %, two at 0.5 %."""
+    focals = np.array([1860.0, 1000.0, 1020.0, 1870.0, 1029.0])
+    assert [g.tolist() for g in focal_groups(focals, 0.03)] == [[1, 2, 4], [0, 3]]
+    assert [g.tolist() for g in focal_groups(np.array([100.0, 101.0]), 0.005)] == [[0], [1]]
+    assert [g.tolist() for g in focal_groups(np.array([100.0, 101.0]), 0.03)] == [[0, 1]]
+    assert focal_groups(np.zeros(0), 0.03) == []
 
 
 def test_sequential_pairs_are_colmaps() -> None:

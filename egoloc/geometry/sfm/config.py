@@ -41,6 +41,7 @@ _STEP_SETTINGS: dict[str, tuple[str, ...]] = {
         "two_view_min_inliers",
         "guided_matching",
         "mapper",
+        "camera_group_tolerance",
         "abs_pose_min_num_inliers",
         "init_min_tri_angle",
         "abs_pose_min_inlier_ratio",
@@ -75,6 +76,12 @@ class SfMConfig:
     # different zooms, renderings of different fields of view); False: one camera shared by
     # every frame (a video). A clip's frames always share one (the stages read poses.camera)
     camera_per_image: bool = False
+    # with camera_per_image, the images of a model whose refined focal lengths agree within
+    # this fraction (in sorted order, gaps under it) are one camera's: their intrinsics are set
+    # to the group's median and the model adjusted again with them fixed (the freedom of a
+    # camera each costs accuracy where there is only one camera: 4.4 mm against 1.4 mm on
+    # scan 002 of EgoLoc's renderings)
+    camera_group_tolerance: float = 0.03
     # features
     max_image_size: int = -1  # longest side SIFT sees (-1: full resolution)
     max_num_features: int = 8192

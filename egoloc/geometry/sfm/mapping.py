@@ -7,6 +7,7 @@ stay separate, told apart by ``model_id`` (:func:`merge_models`).
 
 from __future__ import annotations
 
+import logging
 import os
 import shutil
 from collections.abc import Callable, Sequence
@@ -23,6 +24,8 @@ from egoloc.geometry.sfm.config import SfMConfig
 from egoloc.geometry.sfm.database import colmap_quiet
 from egoloc.geometry.sfm.record import ClipPoses, PosedFrame, assemble_poses
 from egoloc.geometry.sim3 import Sim3
+
+log = logging.getLogger("egoloc.sfm")
 
 _Options = TypeVar("_Options", pycolmap.IncrementalPipelineOptions, pycolmap.GlobalPipelineOptions)
 
@@ -77,18 +80,68 @@ def _mapping_options_global(
     return opts
 
 
+def focal_groups(focals: np.ndarray, tolerance: float) -> list[np.ndarray]:
+    """Images whose focal lengths agree: sorted by focal length, a new group starts where one
+    exceeds the one before it by more than ``tolerance`` (a fraction).
+
+    Args:
+        focals: one per image, pixels, shape ``(N,)``.
+
+    Returns:
+        The groups as indices into ``focals``, smallest focal lengths first.
+    """
+    order = np.argsort(np.asarray(focals, dtype=np.float64), kind="stable")
+    if not len(order):
+        return []
+    ratios = np.asarray(focals, dtype=np.float64)[order]
+    breaks = np.flatnonzero(ratios[1:] > ratios[:-1] * (1.0 + tolerance)) + 1
+    return [np.asarray(g, dtype=np.int64) for g in np.split(order, breaks)]
+
+
+def pool_intrinsics(rec: pycolmap.Reconstruction, tolerance: float) -> list[int]:
+    """Give the registered images of a model with a camera each the median intrinsics of
+    their :func:`focal_groups`, then bundle-adjust poses and points with the intrinsics held.
+
+    Returns:
+        The groups' sizes, in the order of their focal lengths.
+    """
+    images = [image for image in rec.images.values() if image.has_pose]
+    if len({image.camera_id for image in images}) < 2:
+        return [len(images)] if images else []
+    params = np.array([rec.cameras[image.camera_id].params for image in images])
+    groups = focal_groups(params[:, 0], tolerance)
+    for group in groups:
+        median = np.median(params[group], axis=0).tolist()
+        for i in group:
+            rec.cameras[images[i].camera_id].params = median
+    options = pycolmap.BundleAdjustmentOptions()
+    options.refine_focal_length = False
+    options.refine_principal_point = False
+    options.refine_extra_params = False
+    pycolmap.bundle_adjustment(rec, options)
+    return [len(g) for g in groups]
+
+
 def _write_mapped(
-    out_dir: Path, mapper: Callable[[Path], dict[int, pycolmap.Reconstruction]]
+    out_dir: Path,
+    mapper: Callable[[Path], dict[int, pycolmap.Reconstruction]],
+    pool_tolerance: float | None = None,
 ) -> list[pycolmap.Reconstruction]:
     """Run ``mapper`` (its output folder as argument) in a scratch folder and write the
     models it returns atomically to ``out_dir/<k>``, largest first; they are returned in that
-    order."""
+    order. With ``pool_tolerance``, each model's intrinsics are pooled first
+    (:func:`pool_intrinsics`)."""
     tmp = out_dir.with_name(out_dir.name + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
     with colmap_quiet():
         models = mapper(tmp / "raw")
-    ordered = sorted(models.values(), key=lambda r: -r.num_reg_images())
+        ordered = sorted(models.values(), key=lambda r: -r.num_reg_images())
+        if pool_tolerance is not None:
+            for k, rec in enumerate(ordered):
+                sizes = pool_intrinsics(rec, pool_tolerance)
+                log.info("model %d: cameras of %s images by focal length", k,
+                         " + ".join(map(str, sizes)))  # fmt: skip
     shutil.rmtree(tmp / "raw", ignore_errors=True)
     for k, rec in enumerate(ordered):
         (tmp / str(k)).mkdir()
@@ -114,15 +167,24 @@ def run_mapping(
             intrinsics are held fixed.
     """
     pycolmap.set_random_seed(conf.seed)
+    pool = _pool_tolerance(conf, refine_intrinsics)
     if conf.mapper == "incremental":
         incremental = _mapping_options_incremental(conf, names, refine_intrinsics)
         return _write_mapped(
-            out_dir, lambda raw: pycolmap.incremental_mapping(db_path, image_dir, raw, incremental)
+            out_dir,
+            lambda raw: pycolmap.incremental_mapping(db_path, image_dir, raw, incremental),
+            pool,
         )
     global_ = _mapping_options_global(conf, names, refine_intrinsics)
     return _write_mapped(
-        out_dir, lambda raw: pycolmap.global_mapping(db_path, image_dir, raw, global_)
+        out_dir, lambda raw: pycolmap.global_mapping(db_path, image_dir, raw, global_), pool
     )
+
+
+def _pool_tolerance(conf: SfMConfig, refine_intrinsics: bool) -> float | None:
+    """The focal length tolerance models are pooled with (a camera each, refined), else
+    ``None``."""
+    return conf.camera_group_tolerance if conf.camera_per_image and refine_intrinsics else None
 
 
 def extend_model(
@@ -149,6 +211,7 @@ def extend_model(
         lambda raw: pycolmap.incremental_mapping(
             db_path, image_dir, raw, opts, input_path=model_dir
         ),
+        _pool_tolerance(conf, refine_intrinsics),
     )
 
 
