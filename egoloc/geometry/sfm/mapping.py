@@ -118,7 +118,13 @@ def pool_intrinsics(rec: pycolmap.Reconstruction, tolerance: float) -> list[int]
     options.refine_focal_length = False
     options.refine_principal_point = False
     options.refine_extra_params = False
-    pycolmap.bundle_adjustment(rec, options)
+    options.print_summary = False
+    config = pycolmap.BundleAdjustmentConfig()
+    for image_id in rec.reg_image_ids():
+        config.add_image(image_id)
+    config.fix_gauge(pycolmap.BundleAdjustmentGauge.THREE_POINTS)
+    # the adjuster itself: pycolmap.bundle_adjustment logs its heading whatever the log level
+    pycolmap.create_default_bundle_adjuster(options, config, rec).solve()
     return [len(g) for g in groups]
 
 
