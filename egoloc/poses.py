@@ -15,8 +15,8 @@ pipeline. OUT receives:
   (:class:`egoloc.geometry.sfm.record.ClipPoses`; frame ``k`` is image ``k`` of
   ``images.json``'s ``per_image``), the unverified ones listed with why;
 * ``images.json`` and ``images.txt``: the counts, a row per image (posed, verified or why not,
-  model, inliers, mean reprojection error, centre error with ``--geo``), the Sim3 of each model
-  and its residual;
+  model, inliers, mean reprojection error, focal length, centre error with ``--geo``), the Sim3
+  of each model and its residual;
 * ``scene.ply``: the sparse points and the cameras (green: verified, red: flagged);
 * ``sfm/``: the database and models (a rerun resumes from them).
 """

@@ -70,6 +70,10 @@ def pose_clip(
         listed in ``unverified``); check ``failure`` and ``registered``.
     """
     work_dir = Path(work_dir)
+    if conf.camera_per_image:
+        raise InputError("SfMConfig", "camera_per_image",
+                         "false for a clip's frames (one camera: the stages read its intrinsics)",
+                         True)  # fmt: skip
     conf = conf.for_clip(len(frames))
     key = conf.fingerprint(
         None if camera is None else camera.to_dict(),

@@ -3,6 +3,7 @@ renderings of the fixture (slow), every image is posed within millimetres or fla
 
 from __future__ import annotations
 
+import argparse
 import json
 from pathlib import Path
 
@@ -11,7 +12,11 @@ import numpy as np
 import pytest
 
 from egoloc.cli import main
+from egoloc.errors import InputError
+from egoloc.geometry.clip_poses import pose_clip
+from egoloc.geometry.sfm.config import SfMConfig
 from egoloc.geometry.sfm.record import ClipPoses
+from egoloc.poses import add_arguments, config
 from egoloc.report.ply import read_ply
 
 
@@ -53,6 +58,23 @@ def test_bad_geo(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert f"{geo}: expected at least 3 'name X Y Z' lines" in _fails(argv, capsys)
     geo.write_text("geo_0.jpg 0 0\n")
     assert f"{geo}: line 1: expected 'name X Y Z'" in _fails(argv, capsys)
+
+
+def test_a_camera_each_unless_a_video() -> None:
+    """``--cameras``: per image for photos, shared for ``--sequential``, as asked otherwise."""
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    base = ["--images", "in", "--out", "out"]
+    assert config(parser.parse_args(base)).camera_per_image
+    assert not config(parser.parse_args([*base, "--sequential"])).camera_per_image
+    assert not config(parser.parse_args([*base, "--cameras", "shared"])).camera_per_image
+    both = [*base, "--sequential", "--cameras", "per-image"]
+    assert config(parser.parse_args(both)).camera_per_image
+
+
+def test_a_clip_refuses_a_camera_each(tmp_path: Path) -> None:
+    with pytest.raises(InputError, match="camera_per_image: expected false for a clip"):
+        pose_clip([(0, tmp_path / "a.jpg")], None, tmp_path, SfMConfig(camera_per_image=True))
 
 
 @pytest.mark.slow

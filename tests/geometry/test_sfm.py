@@ -31,7 +31,7 @@ from egoloc.geometry.sfm.localization import (
     pair_matches,
     triangulated_correspondences,
 )
-from egoloc.geometry.sfm.mapping import focal_groups
+from egoloc.geometry.sfm.mapping import focal_groups, pool_intrinsics
 from egoloc.geometry.sfm.matching import choose_map_frames, map_frame_pairs, sequential_pairs
 from egoloc.geometry.sfm.record import ClipPoses, PosedFrame, assemble_poses
 from egoloc.geometry.sfm.steps import StepLog
@@ -373,13 +373,51 @@ def test_features_with_one_camera_or_a_camera_each(tmp_path, per_image: bool) ->
 
 
 def test_focal_groups_split_where_focal_lengths_jump() -> None:
-    """1000 and 1020 agree within 3 % (a chain: 1029 joins through 1020), 1860 and 1870 are a
-    second camera; 1.0 % apart is one camera at 3 %, two at 0.5 %."""
+    """1000, 1020 and 1029 agree within 3 % of the smallest, 1860 and 1870 are a second
+    camera; a slow drift does not chain into one group; 1.0 % apart is one camera at 3 %, two
+    at 0.5 %."""
     focals = np.array([1860.0, 1000.0, 1020.0, 1870.0, 1029.0])
     assert [g.tolist() for g in focal_groups(focals, 0.03)] == [[1, 2, 4], [0, 3]]
+    drift = np.array([1000.0, 1020.0, 1040.0, 1060.0])
+    assert [g.tolist() for g in focal_groups(drift, 0.03)] == [[0, 1], [2, 3]]
     assert [g.tolist() for g in focal_groups(np.array([100.0, 101.0]), 0.005)] == [[0], [1]]
     assert [g.tolist() for g in focal_groups(np.array([100.0, 101.0]), 0.03)] == [[0, 1]]
     assert focal_groups(np.zeros(0), 0.03) == []
+
+
+def test_pool_intrinsics_gives_each_camera_its_median_and_adjusts_the_model() -> None:
+    """Eight views with a camera each (pycolmap's synthetic model): six refined around one
+    focal length (1 % noise), two at another; pooled, each group has its median, and the
+    adjustment with them held lowers the reprojection error they start from to under half."""
+    options = pycolmap.SyntheticDatasetOptions()
+    options.num_rigs, options.num_cameras_per_rig, options.num_frames_per_rig = 8, 1, 1
+    options.num_points3D = 300
+    rec = pycolmap.synthesize_dataset(options)
+    images = sorted(rec.images.values(), key=lambda image: image.image_id)
+    rng = np.random.default_rng(0)
+    true_f = rec.cameras[images[0].camera_id].params[0]
+    for k, image in enumerate(images):
+        params = rec.cameras[image.camera_id].params.copy()
+        params[0] = (1.5 if k >= 6 else 1.0) * true_f * (1 + rng.uniform(-0.01, 0.01))
+        rec.cameras[image.camera_id].params = params
+    focals = np.array([rec.cameras[image.camera_id].params[0] for image in images])
+    for k in range(6):  # what the adjustment starts from: the six at their group's median
+        rec.cameras[images[k].camera_id].params[0] = np.median(focals[:6])
+    rec.update_point_3d_errors()
+    before = rec.compute_mean_reprojection_error()
+    for k in range(6):
+        rec.cameras[images[k].camera_id].params[0] = focals[k]
+    assert pool_intrinsics(rec, 0.03) == [6, 2]
+    pooled = np.array([rec.cameras[image.camera_id].params[0] for image in images])
+    np.testing.assert_allclose(pooled[:6], np.median(focals[:6]))
+    np.testing.assert_allclose(pooled[6:], np.median(focals[6:]))
+    rec.update_point_3d_errors()
+    assert rec.compute_mean_reprojection_error() < 0.5 * before
+    # a model whose images share one camera is left alone
+    single = pycolmap.SyntheticDatasetOptions()
+    single.num_rigs, single.num_cameras_per_rig, single.num_frames_per_rig = 1, 1, 6
+    shared = pycolmap.synthesize_dataset(single)
+    assert pool_intrinsics(shared, 0.03) == [6]
 
 
 def test_sequential_pairs_are_colmaps() -> None:
@@ -442,6 +480,14 @@ def test_config_fingerprint_counts_what_each_step_depends_on() -> None:
     mapping = SfMConfig(overlap=5)
     assert conf.fingerprint(step="features") == mapping.fingerprint(step="features")
     assert conf.fingerprint(step="mapping") != mapping.fingerprint(step="mapping")
+    # a camera each: its settings count only when it is on (caches made before stay valid)
+    assert conf.fingerprint() == SfMConfig(camera_group_tolerance=0.1).fingerprint()
+    per_image = SfMConfig(camera_per_image=True)
+    assert per_image.fingerprint(step="features") != conf.fingerprint(step="features")
+    tighter = SfMConfig(camera_per_image=True, camera_group_tolerance=0.01)
+    assert per_image.fingerprint(step="mapping") != tighter.fingerprint(step="mapping")
+    with pytest.raises(InputError, match="camera_group_tolerance"):
+        SfMConfig(camera_group_tolerance=-0.1)
     # localisation is redone on every call: it invalidates no step of the folder
     localization = SfMConfig(loc_neighbors=3)
     for step in ("features", "mapping"):

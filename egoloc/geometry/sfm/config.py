@@ -54,6 +54,9 @@ _STEP_SETTINGS: dict[str, tuple[str, ...]] = {
     ),
 }
 _SPEED_ONLY = ("num_threads",)
+# settings of a camera each: they change nothing while it is off, and then count in no hash
+# (results cached before they existed stay valid)
+_PER_IMAGE = ("camera_per_image", "camera_group_tolerance")
 
 
 class SfMFailure(EgolocError):
@@ -181,6 +184,9 @@ class SfMConfig:
             )
         if self.map_neighbors < 1:
             raise InputError("SfMConfig", "map_neighbors", "a positive integer", self.map_neighbors)
+        if self.camera_group_tolerance < 0:
+            raise InputError("SfMConfig", "camera_group_tolerance", "a fraction of at least 0",
+                             self.camera_group_tolerance)  # fmt: skip
         if self.reg_min_renderings < 3:
             raise InputError(
                 "SfMConfig",
@@ -228,4 +234,6 @@ class SfMConfig:
             names = tuple(name for name in settings if name not in _SPEED_ONLY)
         else:
             names = _STEP_SETTINGS[step]
+        if not self.camera_per_image:
+            names = tuple(name for name in names if name not in _PER_IMAGE)
         return settings_hash({name: settings[name] for name in names}, *inputs)

@@ -74,7 +74,10 @@ def extract_features(
             device=pycolmap.Device.cpu,
         )
     if conf.camera_per_image:  # pycolmap takes given parameters as a known focal length
+        wanted = set(names)
         with open_database(db_path) as db:
+            ids = {image.camera_id for image in db.read_all_images() if image.name in wanted}
             for own in db.read_all_cameras():
-                own.has_prior_focal_length = cam.has_prior_focal_length
-                db.update_camera(own)
+                if own.camera_id in ids:
+                    own.has_prior_focal_length = cam.has_prior_focal_length
+                    db.update_camera(own)

@@ -155,7 +155,9 @@ def triangulated_correspondences(
     Args:
         matches: keypoint index pairs ``(M, 2)`` (image, reference) per reference image id.
         refs: the references (their poses).
-        ref_keypoints: pixels of every keypoint of each reference, ``(N, 2)`` per image id.
+        ref_keypoints: pixels of every keypoint of each reference, ``(N, 2)`` per image id,
+            as ``camera`` would see them (a reference with intrinsics of its own is seen
+            through ``camera`` by :func:`localize_images`).
         skip: keypoints of the image that already have a correspondence, shape ``(S,)``.
         camera: the references' intrinsics.
         conf: ``loc_min_tri_angle`` (degrees) and ``loc_tri_max_error`` (pixels).
@@ -383,6 +385,7 @@ def localize_unregistered(
     camera = poses.camera
     if camera is None:
         raise SfMFailure("cannot localise frames without intrinsics")
+    own_cameras = bool(poses.frame_cameras)  # a camera each: a new frame's focal length too
     images = frame_images(db_path)
     ids = {fn: image_id for fn, (image_id, _) in images.items()}
     names = {fn: name for fn, (_, name) in images.items()}
@@ -415,7 +418,7 @@ def localize_unregistered(
             ids,
             camera,
             conf,
-            estimate_focal=conf.camera_per_image,
+            estimate_focal=own_cameras,
             desc=f"localising (round {r + 1})",
             refused=refused,
         )
@@ -439,7 +442,7 @@ def localize_unregistered(
                 loc.pixels,
                 point_ids,
                 loc.inlier_ratio,
-                loc.camera if conf.camera_per_image else None,
+                loc.camera if own_cameras else None,
             )
         current = replace_frames(
             dataclasses.replace(

@@ -1,8 +1,9 @@
 """Mapping of a clip's matched images with COLMAP's incremental (the paper's settings) or
 global mapper, every model kept (:func:`run_mapping`); the incremental mapper continued from
-the largest model over frames left unposed (:func:`extend_model`); and the models' merge into
-one result: models that share registered frames are aligned into the largest one, the others
-stay separate, told apart by ``model_id`` (:func:`merge_models`).
+the largest model over frames left unposed (:func:`extend_model`); with a camera per image,
+the cameras of a model whose focal lengths agree pooled into one (:func:`pool_intrinsics`); and
+the models' merge into one result: models that share registered frames are aligned into the
+largest one, the others stay separate, told apart by ``model_id`` (:func:`merge_models`).
 """
 
 from __future__ import annotations
@@ -81,8 +82,9 @@ def _mapping_options_global(
 
 
 def focal_groups(focals: np.ndarray, tolerance: float) -> list[np.ndarray]:
-    """Images whose focal lengths agree: sorted by focal length, a new group starts where one
-    exceeds the one before it by more than ``tolerance`` (a fraction).
+    """Images whose focal lengths agree: sorted by focal length, a new group starts at the
+    first one that exceeds its group's smallest by more than ``tolerance`` (a fraction), so no
+    group spans more than that.
 
     Args:
         focals: one per image, pixels, shape ``(N,)``.
@@ -90,17 +92,19 @@ def focal_groups(focals: np.ndarray, tolerance: float) -> list[np.ndarray]:
     Returns:
         The groups as indices into ``focals``, smallest focal lengths first.
     """
-    order = np.argsort(np.asarray(focals, dtype=np.float64), kind="stable")
-    if not len(order):
-        return []
-    ratios = np.asarray(focals, dtype=np.float64)[order]
-    breaks = np.flatnonzero(ratios[1:] > ratios[:-1] * (1.0 + tolerance)) + 1
-    return [np.asarray(g, dtype=np.int64) for g in np.split(order, breaks)]
+    values = np.asarray(focals, dtype=np.float64)
+    groups: list[list[int]] = []
+    for i in np.argsort(values, kind="stable").tolist():
+        if not groups or values[i] > values[groups[-1][0]] * (1.0 + tolerance):
+            groups.append([])
+        groups[-1].append(i)
+    return [np.asarray(g, dtype=np.int64) for g in groups]
 
 
 def pool_intrinsics(rec: pycolmap.Reconstruction, tolerance: float) -> list[int]:
     """Give the registered images of a model with a camera each the median intrinsics of
-    their :func:`focal_groups`, then bundle-adjust poses and points with the intrinsics held.
+    their :func:`focal_groups`, then bundle-adjust poses and points with the intrinsics held
+    (the gauge fixed by three points; a model whose images share one camera is left as is).
 
     Returns:
         The groups' sizes, in the order of their focal lengths.
@@ -268,7 +272,8 @@ def merge_models(
     Args:
         models: reconstructions, largest first.
         frame_ids: database image id of every clip frame.
-        camera: the clip's intrinsics (``None``: taken from the largest model, refined).
+        camera: the clip's intrinsics (``None``: taken from the largest model, refined; with
+            ``own_cameras``, its first image's, what frames without their own fall back to).
         frame_numbers: every frame of the clip, shape ``(F,)`` (those without features in
             the database too: they get no pose).
         own_cameras: each frame keeps the intrinsics its model refined for its own camera

@@ -8,7 +8,8 @@ It chains small steps, each a helper of its own:
    symbolic links where possible;
 2. :func:`~egoloc.geometry.sfm.features.extract_features`: SIFT into ``work_dir/database.db``,
    one camera for every frame (known intrinsics, held fixed later, or an initial guess that
-   the mapper refines);
+   the mapper refines), or with ``camera_per_image`` (a folder of photos) a camera each with
+   that guess;
 3. :func:`~egoloc.geometry.sfm.matching.match_sequential`: each frame against its
    ``overlap`` successors (plus quadratic steps), with loop detection when a vocabulary tree
    is given; images in no order (``matching="unordered"``) by
@@ -18,7 +19,9 @@ It chains small steps, each a helper of its own:
    and every other frame with its ``map_neighbors`` nearest map frames
    (:func:`~egoloc.geometry.sfm.matching.map_frame_pairs`);
 4. :func:`~egoloc.geometry.sfm.mapping.run_mapping`: COLMAP's incremental mapper (the
-   paper's settings) or the global mapper, every model kept, on the map frames;
+   paper's settings) or the global mapper, every model kept, on the map frames (with a camera
+   each, the cameras whose focal lengths agree are pooled after:
+   :func:`~egoloc.geometry.sfm.mapping.pool_intrinsics`);
 5. :func:`~egoloc.geometry.sfm.mapping.merge_models`: models that share registered frames
    are aligned into the largest one; the others stay separate, told apart by ``model_id``;
 6. :func:`~egoloc.geometry.sfm.localization.localize_unregistered`: frames the mapper left

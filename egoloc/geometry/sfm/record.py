@@ -49,7 +49,8 @@ class ClipPoses:
     """Every frame's pose (or none) with the sparse points of one clip.
 
     Attributes:
-        camera: the intrinsics of the clip's frames (``None`` when unknown: failure).
+        camera: the intrinsics of the clip's frames (``None`` when unknown: failure); where
+            frames have their own (``frame_cameras``), the one the others fall back to.
         frame_numbers: sorted clip frame numbers, shape ``(F,)``.
         T_world_cam: camera-to-world poses, shape ``(F, 4, 4)``, NaN where no pose.
         source: ``"mapper"``, ``"localized"`` or ``"none"`` per frame, shape ``(F,)``.
