@@ -441,17 +441,23 @@ def logged(logs: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(f))
 
 
+def _one_detector_config(tmp_path: Path, world: Path, configs: tuple, **trainer) -> Path:
+    """A training config on a detector file of fixed random weights (seed 0) that every
+    process of a run, and any check after it, loads alike."""
+    det, head = configs
+    torch.manual_seed(0)
+    weights = save_detector_checkpoint(tmp_path / "det.pt", ProposalNet(det))
+    return write_config(tmp_path, world, dataclasses.replace(det, weights=str(weights)), head,
+                        **trainer)  # fmt: skip
+
+
 @pytest.mark.slow
 def test_two_processes_fill_the_cache_once_and_validate_as_one(tiny_world, tiny_configs, tmp_path):
     ckpts, cache = tmp_path / "ckpt", tmp_path / "cache"
-    det, head = tiny_configs
-    torch.manual_seed(0)  # one detector file: the runs and the check below share its weights
-    weights = save_detector_checkpoint(tmp_path / "det.pt", ProposalNet(det))
-    cfg = write_config(
+    cfg = _one_detector_config(
         tmp_path,
         tiny_world,
-        dataclasses.replace(det, weights=str(weights)),
-        head,
+        tiny_configs,
         max_steps=10,
         val_check_interval=10,
         check_val_every_n_epoch=None,
@@ -507,14 +513,10 @@ def test_a_damaged_cache_entry_read_by_one_process_ends_the_run_in_one_line(
     is already waiting for it in the gradients' all-reduce: the run ends (every process, no
     hang) with a non-zero status and one line naming the file, not a traceback of gloo."""
     cache = tmp_path / "cache"
-    det, head = tiny_configs
-    torch.manual_seed(0)
-    weights = save_detector_checkpoint(tmp_path / "det.pt", ProposalNet(det))
-    cfg = write_config(
+    cfg = _one_detector_config(
         tmp_path,
         tiny_world,
-        dataclasses.replace(det, weights=str(weights)),
-        head,
+        tiny_configs,
         num_sanity_val_steps=0,
         enable_progress_bar=False,
         enable_checkpointing=False,
