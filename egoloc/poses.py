@@ -101,14 +101,13 @@ def run(args: argparse.Namespace) -> int:
     if args.geo is not None:
         known = known_centres(load_renderings(args.geo), frames, args.geo)
     result = pose_folder(frames, args.out / "sfm", config(args), known, args.geo_max_error)
-    write_outputs(result, args.out)
-    print(format_table(result))
+    print(write_outputs(result, args.out))
     return 0
 
 
-def summary(result: FolderPoses) -> dict[str, Any]:
-    """The counts, errors and registrations of a result (JSON-friendly)."""
-    rows = result.rows()
+def summary(result: FolderPoses, rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """The counts, errors and registrations of a result (JSON-friendly), ``rows`` its
+    :meth:`FolderPoses.rows`."""
     errors = np.array([r["centre_error_m"] for r in rows if r["verified"]
                        and r["centre_error_m"] is not None])  # fmt: skip
     return {
@@ -118,29 +117,35 @@ def summary(result: FolderPoses) -> dict[str, Any]:
         "models": sorted({r["model"] for r in rows if r["posed"]}),
         "median_error_m": float(np.median(errors)) if len(errors) else None,
         "max_error_m": float(np.max(errors)) if len(errors) else None,
-        "registrations": [
-            {
-                "model": r.model_id,
-                "sim3": None if r.sim3 is None else r.sim3.to_dict(),
-                "residual_m": r.residual,
-                "images": len(r.names),
-                "inliers": int(np.sum(r.inliers)),
-                "failure": r.failure,
-            }
-            for r in result.registrations
-        ],
+        "registrations": registrations(result),
         "failure": result.poses.failure,
         "timings": result.timings,
     }
 
 
-def format_table(result: FolderPoses) -> str:
-    """The per-image table, then the registrations, as text."""
+def registrations(result: FolderPoses) -> list[dict[str, Any]]:
+    """Each model's registration (JSON-friendly): its Sim3, residual, images and inliers."""
+    return [
+        {
+            "model": r.model_id,
+            "sim3": None if r.sim3 is None else r.sim3.to_dict(),
+            "residual_m": r.residual,
+            "images": len(r.names),
+            "inliers": int(np.sum(r.inliers)),
+            "failure": r.failure,
+        }
+        for r in result.registrations
+    ]
+
+
+def format_table(result: FolderPoses, rows: list[dict[str, Any]]) -> str:
+    """The per-image table (``rows``, its :meth:`FolderPoses.rows`), then the registrations,
+    as text."""
     lines = [
         f"{'image':<24} {'posed':>5} {'model':>5} {'inliers':>7} {'reproj px':>9} "
         f"{'focal px':>8} {'centre m':>9}  verified"
     ]
-    for r in result.rows():
+    for r in rows:
         err = "" if r["centre_error_m"] is None else f"{r['centre_error_m']:.4f}"
         reproj = "" if r["reprojection_error_px"] is None else f"{r['reprojection_error_px']:.2f}"
         model = "" if r["model"] is None else str(r["model"])
@@ -150,7 +155,7 @@ def format_table(result: FolderPoses) -> str:
             f"{r['image']:<24} {'yes' if r['posed'] else 'no':>5} {model:>5} {r['inliers']:>7} "
             f"{reproj:>9} {focal:>8} {err:>9}  {verdict}"
         )
-    for reg in summary(result)["registrations"]:
+    for reg in registrations(result):
         if reg["sim3"] is None:
             lines.append(f"model {reg['model']}: not registered ({reg['failure']})")
         else:
@@ -163,13 +168,16 @@ def format_table(result: FolderPoses) -> str:
     return "\n".join(lines)
 
 
-def write_outputs(result: FolderPoses, out: Path) -> None:
-    """Write OUT's files (module docstring), each atomically."""
+def write_outputs(result: FolderPoses, out: Path) -> str:
+    """Write OUT's files (module docstring), each atomically; returns the table of
+    ``images.txt`` (the rows are made once: each reprojects every pose's points)."""
     out.mkdir(parents=True, exist_ok=True)
     result.poses.save(out)
-    write_json(out / "images.json", {**summary(result), "per_image": result.rows()})
+    rows = result.rows()
+    write_json(out / "images.json", {**summary(result, rows), "per_image": rows})
+    table = format_table(result, rows)
     with atomic_write(out / "images.txt") as f:
-        f.write(format_table(result) + "\n")
+        f.write(table + "\n")
     poses = result.poses
     centres = poses.T_world_cam[poses.posed, :3, 3].reshape(-1, 3)
     radius = 0.01 * scene_extent(poses.points3d, centres)
@@ -180,3 +188,4 @@ def write_outputs(result: FolderPoses, out: Path) -> None:
         color = VERIFIED_COLOR if poses.verified[i] else FLAGGED_COLOR
         colors.append(np.tile(np.array(color, np.uint8), (len(ball), 1)))
     write_ply(out / "scene.ply", np.concatenate(parts), np.concatenate(colors))
+    return table

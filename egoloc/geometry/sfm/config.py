@@ -80,7 +80,7 @@ class SfMConfig:
     # every frame (a video). A clip's frames always share one (the stages read poses.camera)
     camera_per_image: bool = False
     # with camera_per_image, the images of a model whose refined focal lengths agree within
-    # this fraction (in sorted order, gaps under it) are one camera's: their intrinsics are set
+    # this fraction (no group spans more, from its smallest) are one camera's: intrinsics set
     # to the group's median and the model adjusted again with them fixed (the freedom of a
     # camera each costs accuracy where there is only one camera: 4.4 mm against 1.4 mm on
     # scan 002 of EgoLoc's renderings)
